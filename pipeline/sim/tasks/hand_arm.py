@@ -1,0 +1,199 @@
+"""Shared parts of the single-hand xArm + LEAP tasks (singulation, retrieval, ...).
+
+Teacher observation (appendix, Cluttered Object Singulation): hand root pose and velocity,
+fingertip poses and velocities, target pose and velocity, non-target positions, relative
+hand-object poses, binary tactile per hand link, previous action. We add the goal position and
+the 23 joint positions: with delta joint targets a policy cannot act well without them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+import torch
+
+from pipeline.sim.ik import ArmHandActionConfig, ArmHandController, IKConfig
+from pipeline.sim.robot import (
+    SCENE_BIT,
+    XARM7_HOME,
+    ArmConfig,
+    HandConfig,
+    RobotIndex,
+    add_robot,
+    base_spec,
+)
+from pipeline.sim.tasks.base import Task, TaskConfig
+
+
+@dataclass(frozen=True)
+class HandArmConfig(TaskConfig):
+    """Robot settings of the xArm + LEAP tasks."""
+
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    hand: HandConfig = field(default_factory=HandConfig)
+    action: ArmHandActionConfig = field(default_factory=ArmHandActionConfig)
+    ik: IKConfig = field(default_factory=IKConfig)
+    # Initial flange pose: position (m, world) and a downward-pointing hand rotated by yaw.
+    start_pos: tuple[float, float, float] = (0.40, 0.0, 0.40)
+    start_noise: float = 0.02  # m, uniform noise on the start position per axis
+    hand_open: tuple[float, ...] = (0.0,) * 16  # initial hand joint targets
+    fall_height: float = -0.05  # target below this z (m) ends the episode
+
+
+class HandArmTask(Task):
+    """Base class of tasks with the xArm + LEAP right hand."""
+
+    cfg: HandArmConfig
+    Config = HandArmConfig
+    action_dim = ArmHandController.action_dim
+    num_non_targets = 0
+
+    def build_spec(self) -> mujoco.MjSpec:
+        """Robot plus ground plane; subclasses add their scene in `build_scene`."""
+        spec = base_spec(self.cfg.timestep)
+        spec.worldbody.add_geom(
+            name="floor",
+            type=mujoco.mjtGeom.mjGEOM_PLANE,
+            size=[2, 2, 0.05],
+            contype=SCENE_BIT,
+            conaffinity=SCENE_BIT | 2,
+            rgba=[0.55, 0.6, 0.65, 1],
+        )
+        self.arm_names, self.hand_names = add_robot(spec, self.cfg.arm, self.cfg.hand)
+        self.build_scene(spec)
+        return spec
+
+    def build_scene(self, spec: mujoco.MjSpec) -> None:
+        """Add the task's objects; the movable target is a body named 'target'."""
+        raise NotImplementedError
+
+    def _resolve(self, model: mujoco.MjModel) -> None:
+        self.robot = RobotIndex.build(model, self.arm_names, self.hand_names)
+        super()._resolve(model)
+        self._start_q = self._solve_start(model)
+        self.hand_link_geom = self.robot.geom_link
+
+    def _solve_start(self, model: mujoco.MjModel) -> np.ndarray:
+        """Arm joints that put the flange at the start pose, pointing down (solved once)."""
+        ctrl = ArmHandController(model, self.robot, ik=self.cfg.ik)
+        target_mat = np.diag([1.0, -1.0, -1.0])  # flange z down, palm facing +x
+        q, err = ctrl.ik.solve(np.array(XARM7_HOME), np.array(self.cfg.start_pos), target_mat)
+        if np.linalg.norm(err[:3]) > 1e-3:
+            raise ValueError(f"{self.name}: start_pos {self.cfg.start_pos} is not reachable")
+        return q
+
+    def keypoint_site_names(self) -> list[str]:
+        return list(self.hand_names.keypoint_sites)
+
+    def keypoint_fingers(self) -> list[int]:
+        return list(self.hand_names.keypoint_finger)
+
+    def keypoint_is_tip(self) -> list[bool]:
+        tips = set(self.hand_names.fingertip_bodies)
+        return [s.removesuffix("_kp") in tips for s in self.hand_names.keypoint_sites]
+
+    def make_controller(self, model: mujoco.MjModel) -> ArmHandController:
+        return ArmHandController(model, self.robot, self.cfg.action, self.cfg.ik)
+
+    def reset_robot(self, model: mujoco.MjModel, data: mujoco.MjData, rng) -> None:
+        """Robot at the start pose (with position noise solved by IK), hand open, at rest."""
+        idx = self.robot
+        ctrl = self.make_controller(model)
+        noise = rng.uniform(-self.cfg.start_noise, self.cfg.start_noise, 3)
+        target = np.array(self.cfg.start_pos) + noise
+        q, _ = ctrl.ik.solve(self._start_q, target, np.diag([1.0, -1.0, -1.0]), iters=50)
+        data.qpos[idx.arm_qpos] = q
+        data.ctrl[idx.arm_act] = q
+        hand = np.clip(np.array(self.cfg.hand_open), idx.hand_range[:, 0], idx.hand_range[:, 1])
+        data.qpos[idx.hand_qpos] = hand
+        data.ctrl[idx.hand_act] = hand
+
+    # ----- reads ----------------------------------------------------------------------------
+    def extra_read_shapes(self) -> dict[str, tuple[int, ...]]:
+        return {
+            "arm_q": (7,),
+            "hand_q": (16,),
+            "palm_pose": (7,),
+            "palm_vel": (6,),
+            "tip_pose": (4, 7),
+            "tip_vel": (4, 6),
+            "tactile": (len(self.robot.link_bodies),),
+            "non_target": (self.num_non_targets, 3),
+        }
+
+    def read_extra(self, model, data, buf, i) -> None:
+        idx = self.robot
+        buf["arm_q"][i] = data.qpos[idx.arm_qpos]
+        buf["hand_q"][i] = data.qpos[idx.hand_qpos]
+        vel = np.empty(6)
+        bodies = [idx.palm_body, *idx.fingertip_bodies]
+        for k, b in enumerate(bodies):
+            mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, int(b), vel, 0)
+            pose = np.concatenate([data.xpos[b], data.xquat[b]])
+            v = np.concatenate([vel[3:], vel[:3]])
+            if k == 0:
+                buf["palm_pose"][i], buf["palm_vel"][i] = pose, v
+            else:
+                buf["tip_pose"][i, k - 1], buf["tip_vel"][i, k - 1] = pose, v
+        self.read_non_targets(model, data, buf, i)
+
+    def read_non_targets(self, model, data, buf, i) -> None:
+        """Hook: positions of the fixed clutter (singulation's other books)."""
+
+    def _contacts_extra_reset(self, buf, i) -> None:
+        buf["tactile"][i] = 0.0
+
+    def _contacts_extra(self, model, data, buf, i, g1, g2) -> None:
+        # Robot-robot contacts are disabled, so any contact of a hand link is with the scene.
+        l1, l2 = self.hand_link_geom[g1], self.hand_link_geom[g2]
+        links = np.concatenate([l1[l1 >= 0], l2[l2 >= 0]])
+        buf["tactile"][i, links] = 1.0
+
+    # ----- batch ----------------------------------------------------------------------------
+    def privileged_layout(self) -> dict[str, int]:
+        return {
+            "hand_root_pose": 7,
+            "hand_root_vel": 6,
+            "fingertip_pose": 28,
+            "fingertip_vel": 24,
+            "target_pose": 7,
+            "target_vel": 6,
+            "goal_pos": 3,
+            "non_target_pos": 3 * self.num_non_targets,
+            "rel_hand_target": 3,
+            "rel_target_goal": 3,
+            "rel_tips_target": 12,
+            "tactile": len(self.robot.link_bodies),
+            "joint_pos": 23,
+            "prev_action": self.action_dim,
+        }
+
+    def privileged(self, r: dict[str, torch.Tensor], prev_action: torch.Tensor) -> torch.Tensor:
+        n = prev_action.shape[0]
+        obj = r["obj_pose"][:, :3]
+        parts = [
+            r["palm_pose"],
+            r["palm_vel"],
+            r["tip_pose"].reshape(n, -1),
+            r["tip_vel"].reshape(n, -1),
+            r["obj_pose"],
+            r["obj_vel"],
+            r["goal_pose"][:, :3],
+            r["non_target"].reshape(n, -1),
+            r["palm_pose"][:, :3] - obj,
+            r["goal_pose"][:, :3] - obj,
+            (r["tip_pose"][:, :, :3] - obj[:, None]).reshape(n, -1),
+            r["tactile"],
+            r["arm_q"],
+            r["hand_q"],
+            prev_action,
+        ]
+        return torch.cat(parts, dim=1)
+
+    def proprio(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
+        return torch.cat([r["arm_q"], r["hand_q"]], dim=1)
+
+    def failed(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
+        return r["obj_pose"][:, 2] < self.cfg.fall_height
