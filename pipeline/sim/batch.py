@@ -120,6 +120,7 @@ class BatchedSim:
         if self.dr:
             self.size_scale[i] = self.task.randomize_copy(self.task.model, m, rng)
         self.goal[i] = self.task.reset_copy(m, d, rng)
+        self.controllers[i].reset(d)
         for w in _HEALTH_WARNINGS:
             d.warning[w].number = 0
         self.task.read_copy(m, d, self.buf, i)

@@ -122,6 +122,8 @@ class ArmHandActionConfig:
     pos_scale: float = 0.02  # m of flange translation per control step (0.2 m/s at 10 Hz)
     rot_scale: float = 0.10  # rad of flange rotation per control step
     hand_scale: float = 0.15  # rad of hand joint-target change per control step
+    max_lead_pos: float = 0.04  # m the commanded flange pose may lead the measured one
+    max_lead_rot: float = 0.3  # rad, same for orientation (anti-windup when blocked)
 
 
 class ArmHandController:
@@ -139,19 +141,38 @@ class ArmHandController:
         self.index = index
         self.cfg = cfg or ArmHandActionConfig()
         self.ik = DiffIK(model, index, ik)
+        self.target_pos = np.zeros(3)
+        self.target_mat = np.eye(3)
+
+    def reset(self, data: mujoco.MjData) -> None:
+        """Anchor the commanded flange pose at the measured one (after a reset)."""
+        s = self.index.flange_site
+        self.target_pos = data.site_xpos[s].copy()
+        self.target_mat = data.site_xmat[s].reshape(3, 3).copy()
 
     def apply(self, data: mujoco.MjData, action: np.ndarray) -> None:
         """Write actuator targets for one control step; action components are clipped to [-1, 1]."""
         a = np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0)
         idx, cfg = self.index, self.cfg
         s = idx.flange_site
-        # Relative to the measured flange pose: targets never wind up while the arm is blocked.
+        # The commanded pose integrates the deltas (a zero action holds the pose exactly, where
+        # "measured + delta" would drift with the servo lag), but may only lead the measured
+        # pose by a bounded amount, so it never winds up while the hand is blocked.
         pos = data.site_xpos[s]
         mat = data.site_xmat[s].reshape(3, 3)
-        target_pos = pos + cfg.pos_scale * a[:3]
-        target_mat = rotvec_to_mat(cfg.rot_scale * a[3:6]) @ mat
-        q_now = data.qpos[idx.arm_qpos]
-        q, _ = self.ik.solve(q_now, target_pos, target_mat, iters=self.ik.cfg.control_iters)
+        target_pos = self.target_pos + cfg.pos_scale * a[:3]
+        lead = target_pos - pos
+        dist = np.linalg.norm(lead)
+        if dist > cfg.max_lead_pos:
+            target_pos = pos + lead * (cfg.max_lead_pos / dist)
+        target_mat = rotvec_to_mat(cfg.rot_scale * a[3:6]) @ self.target_mat
+        lead_rot = mat_to_rotvec(target_mat @ mat.T)
+        ang = np.linalg.norm(lead_rot)
+        if ang > cfg.max_lead_rot:
+            target_mat = rotvec_to_mat(lead_rot * (cfg.max_lead_rot / ang)) @ mat
+        self.target_pos, self.target_mat = target_pos, target_mat
+        q_cmd = data.ctrl[idx.arm_act]
+        q, _ = self.ik.solve(q_cmd, target_pos, target_mat, iters=self.ik.cfg.control_iters)
         data.ctrl[idx.arm_act] = q
         hand = data.ctrl[idx.hand_act] + cfg.hand_scale * a[6:22]
         data.ctrl[idx.hand_act] = np.clip(hand, idx.hand_range[:, 0], idx.hand_range[:, 1])
@@ -164,6 +185,9 @@ class HandOnlyController:
 
     def __init__(self, model: mujoco.MjModel, index: RobotIndex):
         self.index = index
+
+    def reset(self, data: mujoco.MjData) -> None:
+        """Nothing to anchor: targets are absolute."""
 
     def apply(self, data: mujoco.MjData, action: np.ndarray) -> None:
         """Map [-1, 1] linearly onto each hand joint's range; the arm holds its targets."""

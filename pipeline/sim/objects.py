@@ -23,7 +23,7 @@ _SIZE_FIELDS: dict[str, tuple[str, ...]] = {
 
 # 48 sections keeps the faceted side within ~0.2% of the true radius.
 _CYLINDER_SECTIONS = 48
-# Subdivision 4 (5120 faces) keeps face normals within ~2 degrees of the radial direction.
+# Subdivision 4 (5120 faces) keeps face normals within ~3 degrees of the radial direction.
 _SPHERE_SUBDIVISIONS = 4
 
 

@@ -51,6 +51,9 @@ class BallController:
     def __init__(self, qpos_adr: np.ndarray, act: np.ndarray, scale: float, limit: float):
         self.qpos_adr, self.act, self.scale, self.limit = qpos_adr, act, scale, limit
 
+    def reset(self, data: mujoco.MjData) -> None:
+        """Nothing to anchor: each step starts from the measured position."""
+
     def apply(self, data: mujoco.MjData, action: np.ndarray) -> None:
         """Move the target from the ball's measured position, within the arena."""
         a = np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0)

@@ -1,0 +1,39 @@
+"""The `pipeline` command: one subcommand per working stage."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import tyro
+
+from pipeline.sim.demo import SimDemoConfig
+
+
+def tasks() -> None:
+    """List the registered tasks with a one-line description each."""
+    from pipeline.sim.tasks import DEFAULT_TASK, TASKS
+
+    width = max(len(n) for n in TASKS)
+    for name, cls in TASKS.items():
+        mark = " (default)" if name == DEFAULT_TASK else ""
+        print(f"{name:<{width}}  {cls.description}{mark}")
+
+
+def sim_demo(cfg: Annotated[SimDemoConfig, tyro.conf.arg(name="")]) -> None:
+    """Roll out the default task briefly; save a picture of the scene and a summary."""
+    from pipeline.sim.demo import run_sim_demo
+
+    run_sim_demo(cfg)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point of the console script."""
+    tyro.extras.subcommand_cli_from_dict(
+        {"tasks": tasks, "sim-demo": sim_demo},
+        description="Sim-to-real pipeline for a LEAP hand on an xArm (ContactExplorer).",
+        args=argv,
+    )
+
+
+if __name__ == "__main__":
+    main()
