@@ -1,4 +1,4 @@
-"""Sim-to-real pipeline for a LEAP hand on an xArm, around the ContactExplorer exploration reward."""
+"""Sim-to-real pipeline for a LEAP hand on an xArm around the ContactExplorer exploration reward."""
 
 import os
 

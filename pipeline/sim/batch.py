@@ -134,9 +134,8 @@ class BatchedSim:
             self._unstable[i] = True
             return
         bad = any(d.warning[w].number > 0 for w in _HEALTH_WARNINGS)
-        if bad or not np.isfinite(d.qpos).all() or not np.isfinite(d.qvel).all():
-            self._unstable[i] = True
-        elif m.nv and np.abs(d.qacc).max() > self.cfg.max_qacc:
+        finite = np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
+        if bad or not finite or (m.nv and np.abs(d.qacc).max() > self.cfg.max_qacc):
             self._unstable[i] = True
         else:
             self.task.read_copy(m, d, self.buf, i)
@@ -243,8 +242,12 @@ class BatchedSim:
         tip = ((r["kp_force"] > self.cfg.contact_force) & self.keypoint_is_tip).any(dim=1)
         gate = self.task.contact_gate(r, tip)
         terms, success = reward_terms(
-            self._obs["kp_dist"], r["obj_pose"][:, :3], r["goal_pose"][:, :3], gate,
-            self.reward_state, self.cfg,
+            self._obs["kp_dist"],
+            r["obj_pose"][:, :3],
+            r["goal_pose"][:, :3],
+            gate,
+            self.reward_state,
+            self.cfg,
         )
         terms["gate"] = gate.float()
         reward = weighted_reward(terms, self.cfg)

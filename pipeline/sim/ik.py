@@ -179,7 +179,7 @@ class ArmHandController:
 
 
 class HandOnlyController:
-    """Action (16,) in [-1, 1] = absolute hand joint targets over each joint's range; wrist fixed."""
+    """Action (16,) in [-1, 1] = absolute hand joint targets over their ranges; wrist fixed."""
 
     action_dim = 16
 

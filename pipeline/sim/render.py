@@ -13,10 +13,10 @@ def render(
     data: mujoco.MjData,
     width: int = 640,
     height: int = 480,
-    lookat=(0.55, 0.0, 0.15),
-    distance: float = 1.1,
-    azimuth: float = 205.0,
-    elevation: float = -25.0,
+    lookat=(0.55, 0.0, 0.2),
+    distance: float = 1.2,
+    azimuth: float = 120.0,
+    elevation: float = -30.0,
 ) -> np.ndarray:
     """(H, W, 3) uint8 RGB image from a free camera; raises RuntimeError without OpenGL."""
     cam = mujoco.MjvCamera()

@@ -38,7 +38,6 @@ def approach_actions(
     ex = sim.explore
     pose = ex["object_pose"].double().numpy()
     kps = ex["keypoints"].double().numpy()[:, kp]
-    normals = ex["keypoint_normals"].double().numpy()[:, kp]
     reads = sim._obs["reads"]
     hand_now = reads["hand_q"].double().numpy()
     acts = np.zeros((sim.num_envs, task.action_dim))

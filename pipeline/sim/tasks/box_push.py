@@ -97,8 +97,13 @@ class BoxPush(Task):
             friction=[0.1, 0.005, 0.0001],
             rgba=[0.4, 0.4, 0.45, 1],
         )
-        spec.worldbody.add_site(name="goal", pos=[0, 0, 0.01], size=[0.3, 0.01, 0], rgba=[0, 1, 0, 0.5],
-                                type=mujoco.mjtGeom.mjGEOM_CYLINDER)
+        spec.worldbody.add_site(
+            name="goal",
+            pos=[0, 0, 0.01],
+            size=[0.3, 0.01, 0],
+            rgba=[0, 1, 0, 0.5],
+            type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+        )
         box = spec.worldbody.add_body(name="target", pos=[cfg.box_start_x, 0, half])
         box.add_freejoint(name="target_joint")
         box.add_geom(
@@ -140,7 +145,9 @@ class BoxPush(Task):
             # Rotate +z onto (c, s, 0): a quarter turn about the axis (-s, c, 0).
             quat = [np.cos(np.pi / 4), -s * np.sin(np.pi / 4), c * np.sin(np.pi / 4), 0.0]
             ball.add_site(
-                name=f"ball_kp{k}", pos=[cfg.ball_radius * c, cfg.ball_radius * s, 0], quat=quat,
+                name=f"ball_kp{k}",
+                pos=[cfg.ball_radius * c, cfg.ball_radius * s, 0],
+                quat=quat,
                 size=[0.03, 0, 0],
             )
         return spec

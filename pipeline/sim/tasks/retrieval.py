@@ -57,12 +57,22 @@ class Retrieval(HandArmTask):
             friction=[0.6, 0.005, 0.0001],
         )
         outer = w / 2 + t
-        spec.worldbody.add_geom(name="bin_floor", size=[outer, outer, t / 2], pos=[cx, cy, t / 2], **kw)
+        spec.worldbody.add_geom(
+            name="bin_floor", size=[outer, outer, t / 2], pos=[cx, cy, t / 2], **kw
+        )
         zc = t + h / 2
-        spec.worldbody.add_geom(name="wall_py", size=[outer, t / 2, h / 2], pos=[cx, cy + w / 2 + t / 2, zc], **kw)
-        spec.worldbody.add_geom(name="wall_ny", size=[outer, t / 2, h / 2], pos=[cx, cy - w / 2 - t / 2, zc], **kw)
-        spec.worldbody.add_geom(name="wall_px", size=[t / 2, w / 2, h / 2], pos=[cx + w / 2 + t / 2, cy, zc], **kw)
-        spec.worldbody.add_geom(name="wall_nx", size=[t / 2, w / 2, h / 2], pos=[cx - w / 2 - t / 2, cy, zc], **kw)
+        spec.worldbody.add_geom(
+            name="wall_py", size=[outer, t / 2, h / 2], pos=[cx, cy + w / 2 + t / 2, zc], **kw
+        )
+        spec.worldbody.add_geom(
+            name="wall_ny", size=[outer, t / 2, h / 2], pos=[cx, cy - w / 2 - t / 2, zc], **kw
+        )
+        spec.worldbody.add_geom(
+            name="wall_px", size=[t / 2, w / 2, h / 2], pos=[cx + w / 2 + t / 2, cy, zc], **kw
+        )
+        spec.worldbody.add_geom(
+            name="wall_nx", size=[t / 2, w / 2, h / 2], pos=[cx - w / 2 - t / 2, cy, zc], **kw
+        )
         gtype, gsize = self.target_shape.mujoco_geom()
         target = spec.worldbody.add_body(name="target", pos=[cx, cy, t + cfg.cube_size / 2])
         target.add_freejoint(name="target_joint")

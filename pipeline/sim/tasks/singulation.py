@@ -122,7 +122,7 @@ class Singulation(HandArmTask):
         data.qpos[self.target_qpos : self.target_qpos + 3] = pos
         data.qpos[self.target_qpos + 3 : self.target_qpos + 7] = [1, 0, 0, 0]
         mujoco.mj_forward(model, data)
-        goal = np.array([*(pos + [-cfg.pull_distance, 0.0, 0.0]), 1.0, 0.0, 0.0, 0.0])
+        goal = np.array([*(pos + np.array([-cfg.pull_distance, 0.0, 0.0])), 1.0, 0.0, 0.0, 0.0])
         return goal
 
     def read_non_targets(self, model, data, buf, i) -> None:

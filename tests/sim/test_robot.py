@@ -1,0 +1,155 @@
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from pipeline.sim.ik import ArmHandController, DiffIK, HandOnlyController
+from pipeline.sim.robot import (
+    FINGERS,
+    XARM7_HOME,
+    ArmConfig,
+    HandConfig,
+    RobotIndex,
+    add_robot,
+    base_spec,
+    build_arm,
+    build_hand,
+)
+
+
+@pytest.fixture(scope="module")
+def robot():
+    spec = base_spec()
+    arm, hand = add_robot(spec)
+    model = spec.compile()
+    return model, RobotIndex.build(model, arm, hand), hand
+
+
+def test_layout_matches_leap(robot):
+    model, idx, hand = robot
+    assert len(idx.arm_qpos) == 7 and len(idx.hand_qpos) == 16 and model.nu == 23
+    assert idx.num_keypoints >= 12 and idx.num_fingers == len(FINGERS) == 4
+    # Every finger has keypoints on its proximal, middle and distal links.
+    for f in range(4):
+        names = [
+            s for s, k in zip(hand.keypoint_sites, hand.keypoint_finger, strict=True) if k == f
+        ]
+        assert {n.split("_")[2] for n in names} == {"proximal", "middle", "distal"}
+    # XL330-like servos: torque limited.
+    assert np.allclose(np.abs(model.actuator_forcerange[idx.hand_act]), 0.22)
+
+
+def test_keypoint_normals_point_out_of_the_palmar_surface(robot):
+    model, idx, _ = robot
+    data = mujoco.MjData(model)
+    data.qpos[idx.arm_qpos] = XARM7_HOME
+    mujoco.mj_forward(model, data)
+    palm_normal = data.xmat[idx.palm_body].reshape(3, 3)[:, 0]  # palmar side is +x of the palm
+    for s, f in zip(idx.keypoint_sites, idx.keypoint_finger, strict=True):
+        n = data.site_xmat[s].reshape(3, 3)[:, 2]
+        if f < 3:  # the long fingers are straight at zero: their pads face the palm's way
+            assert n @ palm_normal > 0.99
+        # A point just outside along the normal is outside the link geom (normal is outward).
+        body = model.site_bodyid[s]
+        geoms = np.flatnonzero(model.geom_bodyid == body)
+        p_out = data.site_xpos[s] + 2e-3 * n
+        p_in = data.site_xpos[s] - 2e-3 * n
+        g = geoms[0]
+        rot, center = data.geom_xmat[g].reshape(3, 3), data.geom_xpos[g]
+
+        def local(p, rot=rot, center=center):
+            return rot.T @ (p - center)
+
+        half = model.geom_size[g]
+        assert np.any(np.abs(local(p_out)) > half + 1e-9)
+        assert np.all(np.abs(local(p_in)) <= half + 1e-9)
+
+
+def test_left_hand_mirrors_right():
+    spec = base_spec()
+    world = spec.worldbody
+    rbody = world.add_body(name="rmount")
+    lbody = world.add_body(name="lmount")
+    r = build_hand(spec, rbody, HandConfig(), side="right", prefix="r_")
+    lh = build_hand(spec, lbody, HandConfig(), side="left", prefix="l_")
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-0.3, 0.8, 16)
+    for names, qq in ((r, q), (lh, q)):
+        for j, v in zip(names.joints, qq, strict=True):
+            data.qpos[model.joint(j).qposadr] = v
+    mujoco.mj_forward(model, data)
+    for a, b in zip(r.keypoint_sites, lh.keypoint_sites, strict=True):
+        pa, pb = data.site_xpos[model.site(a).id], data.site_xpos[model.site(b).id]
+        assert np.allclose(pa * [1, -1, 1], pb, atol=1e-9)
+
+
+def test_ik_reaches_random_reachable_targets(robot):
+    model, idx, _ = robot
+    ik = DiffIK(model, idx)
+    rng = np.random.default_rng(0)
+    home = np.array(XARM7_HOME)
+    for _ in range(40):
+        q_goal = np.clip(home + rng.uniform(-0.5, 0.5, 7), idx.arm_range[:, 0], idx.arm_range[:, 1])
+        pos, mat = ik.flange_pose(q_goal)
+        q, _ = ik.solve(home, pos, mat)
+        p2, m2 = ik.flange_pose(q)
+        assert np.linalg.norm(p2 - pos) < 2e-3
+        cos = np.clip((np.trace(m2.T @ mat) - 1) / 2, -1, 1)
+        assert np.degrees(np.arccos(cos)) < 1.0
+        assert np.all(q >= idx.arm_range[:, 0]) and np.all(q <= idx.arm_range[:, 1])
+
+
+def test_ik_respects_joint_limits_for_unreachable_targets(robot):
+    model, idx, _ = robot
+    ik = DiffIK(model, idx)
+    q, err = ik.solve(np.array(XARM7_HOME), np.array([3.0, 0.0, 0.3]), np.eye(3), iters=100)
+    assert np.all(q >= idx.arm_range[:, 0]) and np.all(q <= idx.arm_range[:, 1])
+    assert np.linalg.norm(err[:3]) > 1.0  # it reports that it did not get there
+
+
+def test_delta_pose_action_moves_the_flange(robot):
+    model, idx, _ = robot
+    data = mujoco.MjData(model)
+    data.qpos[idx.arm_qpos] = XARM7_HOME
+    data.ctrl[idx.arm_act] = XARM7_HOME
+    mujoco.mj_forward(model, data)
+    ctrl = ArmHandController(model, idx)
+    ctrl.reset(data)
+    start = data.site_xpos[idx.flange_site].copy()
+    action = np.zeros(22)
+    action[0] = 1.0  # +x at full scale for 10 control steps
+    for k in range(15):
+        if k == 10:
+            action[:] = 0.0  # then hold: the servos settle on the commanded pose
+        ctrl.apply(data, action)
+        mujoco.mj_step(model, data, nstep=20)
+    moved = data.site_xpos[idx.flange_site] - start
+    expected = 10 * ctrl.cfg.pos_scale
+    assert moved[0] == pytest.approx(expected, abs=0.02)
+    assert abs(moved[1]) < 0.01 and abs(moved[2]) < 0.015
+    assert np.linalg.norm(data.site_xpos[idx.flange_site] - ctrl.target_pos) < 0.005
+    # Hand deltas accumulate on the targets and stay inside the joint range.
+    action[:] = 0
+    action[6:] = 1.0
+    for _ in range(40):
+        ctrl.apply(data, action)
+    assert np.allclose(data.ctrl[idx.hand_act], idx.hand_range[:, 1])
+
+
+def test_hand_only_controller_maps_to_joint_range(robot):
+    model, idx, _ = robot
+    data = mujoco.MjData(model)
+    c = HandOnlyController(model, idx)
+    c.apply(data, -np.ones(16))
+    assert np.allclose(data.ctrl[idx.hand_act], idx.hand_range[:, 0])
+    c.apply(data, np.ones(16))
+    assert np.allclose(data.ctrl[idx.hand_act], idx.hand_range[:, 1])
+
+
+def test_builders_refuse_degree_specs():
+    spec = mujoco.MjSpec()
+    with pytest.raises(ValueError, match="radians"):
+        build_arm(spec, ArmConfig())

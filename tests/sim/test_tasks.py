@@ -1,0 +1,186 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.sim.batch import BatchedSim
+from pipeline.sim.scripted import approach_actions
+from pipeline.sim.tasks import TASKS, get_task_class, make_task
+from pipeline.sim.tasks.base import RewardState, TaskConfig, reward_terms
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_task_steps_with_random_actions_and_keeps_declared_shapes(name):
+    sim = BatchedSim(name, num_envs=2, seed=0, threads=2)
+    task = sim.task
+    res = sim.reset()
+    gen = torch.Generator().manual_seed(0)
+    n, L, M = 2, task.num_keypoints, task.cfg.surface_points
+    for _ in range(200):
+        res = sim.step(torch.rand(n, task.action_dim, generator=gen) * 2 - 1)
+        assert res.privileged.shape == (n, task.privileged_dim)
+        assert torch.isfinite(res.privileged).all() and torch.isfinite(res.proprio).all()
+        assert torch.isfinite(res.reward).all()
+    assert res.proprio.shape == (n, 2 if name == "box_push" else 23)
+    ex = res.explore
+    assert ex["keypoints"].shape == ex["keypoint_normals"].shape == (n, L, 3)
+    assert ex["keypoint_force"].shape == ex["keypoint_distance"].shape == (n, L)
+    assert ex["surface_points"].shape == (n, M, 3)
+    assert ex["object_pose"].shape == ex["goal_pose"].shape == (n, 7)
+    assert ex["obstacles"].shape[-1] == 10
+    for v in ex.values():
+        assert torch.isfinite(v.float()).all()
+    assert torch.allclose(ex["keypoint_normals"].norm(dim=-1), torch.ones(n, L), atol=1e-4)
+    assert set(res.reward_terms) >= {"reach", "target", "maintain", "success"}
+    # Episodes ran past their limit, so auto-reset happened: counters restarted.
+    assert int(sim.steps.max()) <= task.cfg.episode_steps
+    sim.close()
+
+
+def test_surface_points_follow_the_object_pose():
+    sim = BatchedSim("retrieval", num_envs=1, seed=0, threads=1)
+    sim.reset()
+    ex = sim.explore
+    centroid = ex["surface_points"][0].mean(0)
+    assert torch.allclose(centroid, ex["object_pose"][0, :3], atol=3e-3)
+    d = ex["keypoint_distance"][0]
+    brute = torch.cdist(ex["keypoints"][0], ex["surface_points"][0]).min(1).values
+    assert torch.allclose(d, brute)
+
+
+def test_scripted_approach_registers_keypoint_contact_with_the_target():
+    sim = BatchedSim("singulation", num_envs=2, seed=1, threads=2)
+    sim.reset()
+    cfg = sim.cfg
+    touched = torch.zeros(2, dtype=torch.bool)
+    for _ in range(60):
+        res = sim.step(approach_actions(sim))
+        ex = res.explore
+        contact = (ex["keypoint_distance"] < cfg.contact_distance) & (
+            ex["keypoint_force"] > cfg.contact_force
+        )
+        touched |= contact.any(1)
+    assert touched.all(), "every copy's palmar keypoints should touch the book"
+    sim.close()
+
+
+def test_same_seed_same_trajectory_and_other_seed_differs():
+    def rollout(seed):
+        sim = BatchedSim("box_push", num_envs=3, seed=seed, threads=2)
+        sim.reset()
+        gen = torch.Generator().manual_seed(7)
+        out = []
+        for _ in range(30):
+            res = sim.step(torch.rand(3, 2, generator=gen) * 2 - 1)
+            out.append(res.privileged)
+        sim.close()
+        return torch.stack(out)
+
+    a, b, c = rollout(0), rollout(0), rollout(1)
+    assert torch.equal(a, b)
+    assert not torch.equal(a, c)
+
+
+def test_thread_count_does_not_change_results():
+    outs = []
+    for threads in (1, 2):
+        sim = BatchedSim("retrieval", num_envs=3, seed=3, threads=threads)
+        sim.reset()
+        gen = torch.Generator().manual_seed(1)
+        for _ in range(5):
+            res = sim.step(torch.rand(3, 22, generator=gen) * 2 - 1)
+        outs.append(res.privileged)
+        sim.close()
+    assert torch.equal(outs[0], outs[1])
+
+
+def test_injected_nan_resets_one_copy_only():
+    sim = BatchedSim("retrieval", num_envs=3, seed=0, threads=2)
+    sim.reset()
+    zero = torch.zeros(3, 22)
+    for _ in range(3):
+        sim.step(zero)
+    before = sim.steps.clone()
+    sim.datas[1].qvel[:] = np.nan
+    res = sim.step(zero)
+    assert res.info["unstable_resets"] == 1
+    assert res.truncated.tolist() == [False, True, False]
+    assert sim.steps.tolist() == [int(before[0]) + 1, 0, int(before[2]) + 1]
+    assert torch.isfinite(res.privileged).all() and float(res.reward[1]) == 0.0
+    res = sim.step(zero)  # and the batch goes on
+    assert res.info["unstable_resets"] == 0
+
+
+def test_action_shape_is_checked():
+    sim = BatchedSim("box_push", num_envs=2, seed=0, threads=1)
+    sim.reset()
+    with pytest.raises(ValueError, match="action shape"):
+        sim.step(torch.zeros(2, 5))
+
+
+def test_unknown_task_names_the_registered_ones():
+    with pytest.raises(ValueError, match="registered tasks: box_push, retrieval, singulation"):
+        get_task_class("pick_place")
+
+
+def test_domain_randomization_varies_copies_within_ranges():
+    task = make_task("retrieval")
+    sim = BatchedSim(task, num_envs=4, seed=0, threads=1, domain_randomization=True)
+    sim.reset()
+    dr = task.cfg.dr
+    base_f = task.model.geom_friction[0, 0]
+    fr = [m.geom_friction[0, 0] / base_f for m in sim.models]
+    assert len(set(np.round(fr, 6))) == 4
+    assert all(dr.friction_scale.low <= f <= dr.friction_scale.high for f in fr)
+    assert all(dr.size_scale.low <= s <= dr.size_scale.high for s in sim.size_scale)
+    # Surface points scale with the randomised object size.
+    ex = sim.explore
+    spread = (ex["surface_points"] - ex["object_pose"][:, None, :3]).norm(dim=-1).max(dim=1).values
+    ratio = spread / spread[0]
+    assert torch.allclose(
+        ratio, torch.as_tensor(sim.size_scale / sim.size_scale[0]).float(), atol=1e-3
+    )
+
+
+def test_timestep_must_divide_the_control_period():
+    with pytest.raises(ValueError, match="whole number of timesteps"):
+        TaskConfig(control_hz=10.0, timestep=0.003)
+
+
+# ----- the appendix's reward template on hand-made inputs ---------------------------------
+
+
+def _state(n=1, L=2):
+    return RewardState.create(n, L, TaskConfig())
+
+
+def test_reach_delta_pays_only_new_progress():
+    cfg, st = TaskConfig(), _state()
+    goal, obj = torch.zeros(1, 3), torch.ones(1, 3)
+    no = torch.zeros(1, dtype=torch.bool)
+    t1, _ = reward_terms(torch.tensor([[0.2, 0.3]]), obj, goal, no, st, cfg)
+    assert float(t1["reach"]) == pytest.approx((0.1 + 0.0) / 2)
+    t2, _ = reward_terms(torch.tensor([[0.25, 0.3]]), obj, goal, no, st, cfg)  # moved away
+    assert float(t2["reach"]) == 0.0
+    t3, _ = reward_terms(torch.tensor([[0.1, 0.3]]), obj, goal, no, st, cfg)  # beyond best
+    assert float(t3["reach"]) == pytest.approx(0.05)
+
+
+def test_goal_progress_is_gated_on_contact_and_success_needs_a_hold():
+    cfg, st = TaskConfig(), _state()
+    d = torch.full((1, 2), 0.01)
+    goal = torch.zeros(1, 3)
+    yes, no = torch.ones(1, dtype=torch.bool), torch.zeros(1, dtype=torch.bool)
+    t, _ = reward_terms(d, torch.tensor([[0.5, 0, 0]]), goal, no, st, cfg)
+    assert float(t["target"]) == 0.0 and float(st.goal_min) == pytest.approx(cfg.goal_init)
+    t, _ = reward_terms(d, torch.tensor([[0.5, 0, 0]]), goal, yes, st, cfg)
+    assert float(t["target"]) == pytest.approx(0.1)
+    succ = []
+    for _ in range(cfg.success_hold_steps):
+        t, s = reward_terms(d, torch.tensor([[0.05, 0, 0]]), goal, yes, st, cfg)
+        succ.append(bool(s))
+        assert float(t["maintain"]) == 1.0
+    assert succ == [False] * (cfg.success_hold_steps - 1) + [True]
+    st.reset(torch.ones(1, dtype=torch.bool), cfg)
+    assert int(st.hold) == 0 and float(st.goal_min) == pytest.approx(cfg.goal_init)

@@ -1,0 +1,38 @@
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from pipeline.cli import main
+
+
+def test_tasks_lists_every_registered_task(capsys):
+    main(["tasks"])
+    out = capsys.readouterr().out
+    for name in ("singulation", "retrieval", "box_push"):
+        assert name in out
+    assert "(default)" in out
+
+
+def test_sim_demo_tiny_run_writes_summary(tmp_path, capsys):
+    main(["sim-demo", "--steps", "3", "--num-envs", "2", "--out", str(tmp_path)])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["task"] == "singulation" and summary["steps"] == 3
+    assert summary["unstable_resets"] == 0
+    out = capsys.readouterr().out
+    assert "summary:" in out and str(tmp_path) in out
+
+
+def test_sim_demo_rejects_an_unknown_task(tmp_path):
+    with pytest.raises(ValueError, match="registered tasks"):
+        main(["sim-demo", "--task", "nope", "--out", str(tmp_path)])
+
+
+def test_console_script_help_lists_working_stages():
+    out = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", "--help"], capture_output=True, text=True, check=True
+    ).stdout
+    assert "tasks" in out and "sim-demo" in out
