@@ -39,12 +39,14 @@ def pose_error(pos, mat, target_pos, target_mat) -> np.ndarray:
     return np.concatenate([target_pos - pos, mat_to_rotvec(target_mat @ mat.T)])
 
 
+_EYE6 = np.eye(6)
+
+
 def dls_step(jac: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:
     """Damped least squares: dq = J^T (J J^T + d^2 I)^-1 e. jac (..., 6, n), err (..., 6)."""
-    jjt = jac @ np.swapaxes(jac, -1, -2)
-    eye = np.eye(jac.shape[-2])
-    y = np.linalg.solve(jjt + damping**2 * eye, err[..., None])
-    return (np.swapaxes(jac, -1, -2) @ y)[..., 0]
+    jt = np.swapaxes(jac, -1, -2)
+    y = np.linalg.solve(jac @ jt + (damping * damping) * _EYE6, err[..., None])
+    return (jt @ y)[..., 0]
 
 
 @dataclass(frozen=True)
@@ -53,7 +55,7 @@ class IKConfig:
 
     damping: float = 0.02  # keeps steps bounded near singularities
     max_step: float = 0.2  # rad per iteration, so one bad Jacobian cannot throw the arm
-    control_iters: int = 3  # iterations per control step (the target is close)
+    control_iters: int = 1  # per control step: the target is close and errors carry over
     solve_iters: int = 200  # iterations for a full solve (resets, tests)
     tol_pos: float = 2e-4  # m
     tol_rot: float = 2e-3  # rad

@@ -1,0 +1,75 @@
+"""Simulation throughput: the batched step against raw physics, and 1 against 2 threads.
+
+For each task at N copies: control steps per second (all copies together) of
+`BatchedSim.step` (controller + physics + reads + observations + rewards) and of raw
+`mj_step` on the same copies (physics only), with 1 and 2 worker threads, in one run.
+Targets on the 2-core machine: batched/raw >= 0.8, and 2 threads >= 1.7x one thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from pipeline.sim.batch import BatchedSim
+from pipeline.sim.tasks import TASKS
+
+
+def measure(sim: BatchedSim, steps: int, raw: bool) -> float:
+    """Control steps per second over all copies."""
+    gen = torch.Generator().manual_seed(0)
+    actions = [
+        torch.rand(sim.num_envs, sim.task.action_dim, generator=gen) * 2 - 1 for _ in range(steps)
+    ]
+    sim.reset()
+    for a in actions[:2]:  # warm-up
+        sim.raw_step() if raw else sim.step(a)
+    t0 = time.perf_counter()
+    for a in actions:
+        sim.raw_step() if raw else sim.step(a)
+    return sim.num_envs * steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--num-envs", type=int, default=64)
+    p.add_argument("--steps", type=int, default=12, help="batched steps per measurement")
+    p.add_argument("--tasks", nargs="*", default=sorted(TASKS))
+    p.add_argument("--out", type=Path, default=Path("data/benchmarks/sim_throughput.json"))
+    args = p.parse_args()
+    results = {}
+    print(
+        f"N={args.num_envs}, {args.steps} control steps per measurement (steps/s over all copies)"
+    )
+    print(f"{'task':<12} {'thr':>3} {'batched':>9} {'raw':>9} {'batched/raw':>11}")
+    for name in args.tasks:
+        row = {}
+        for threads in (1, 2):
+            sim = BatchedSim(name, num_envs=args.num_envs, seed=0, threads=threads)
+            raw = measure(sim, args.steps, raw=True)
+            batched = measure(sim, args.steps, raw=False)
+            sim.close()
+            row[f"threads{threads}"] = {"batched": batched, "raw": raw, "ratio": batched / raw}
+            print(f"{name:<12} {threads:>3} {batched:>9.0f} {raw:>9.0f} {batched / raw:>11.2f}")
+        row["thread_speedup_batched"] = row["threads2"]["batched"] / row["threads1"]["batched"]
+        row["thread_speedup_raw"] = row["threads2"]["raw"] / row["threads1"]["raw"]
+        print(
+            f"{name:<12} 2-thread speed-up: batched {row['thread_speedup_batched']:.2f}x, "
+            f"raw {row['thread_speedup_raw']:.2f}x"
+        )
+        results[name] = row
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.with_suffix(".tmp")
+    tmp.write_text(
+        json.dumps({"num_envs": args.num_envs, "steps": args.steps, "tasks": results}, indent=2)
+    )
+    tmp.replace(args.out)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
