@@ -13,25 +13,49 @@ import json
 import time
 from pathlib import Path
 
+import mujoco
+import numpy as np
 import torch
 
 from pipeline.sim.batch import BatchedSim
 from pipeline.sim.tasks import TASKS
 
 
-def measure(sim: BatchedSim, steps: int, raw: bool) -> float:
-    """Control steps per second over all copies."""
+def measure(task: str, num_envs: int, threads: int, steps: int) -> tuple[float, float]:
+    """(batched, raw) control steps per second over all copies, on identical physics.
+
+    The raw run replays, on a fresh batch with the same seed, the actuator targets the batched
+    run's controllers computed: the same contacts and solver work, minus everything else.
+    """
     gen = torch.Generator().manual_seed(0)
-    actions = [
-        torch.rand(sim.num_envs, sim.task.action_dim, generator=gen) * 2 - 1 for _ in range(steps)
-    ]
+    actions = [torch.rand(num_envs, 64, generator=gen) * 2 - 1 for _ in range(steps + 2)]
+    sim = BatchedSim(task, num_envs=num_envs, seed=0, threads=threads)
+    a_dim = sim.task.action_dim
     sim.reset()
-    for a in actions[:2]:  # warm-up
-        sim.raw_step() if raw else sim.step(a)
-    t0 = time.perf_counter()
-    for a in actions:
-        sim.raw_step() if raw else sim.step(a)
-    return sim.num_envs * steps / (time.perf_counter() - t0)
+    ctrl_log = []
+    for k, a in enumerate(actions):
+        if k == 2:  # after two warm-up steps
+            t0 = time.perf_counter()
+        sim.step(a[:, :a_dim])
+        ctrl_log.append(np.stack([d.ctrl.copy() for d in sim.datas]))
+    batched = num_envs * steps / (time.perf_counter() - t0)
+    sim.close()
+
+    sim = BatchedSim(task, num_envs=num_envs, seed=0, threads=threads)
+    sim.reset()
+    sub = sim.cfg.substeps
+
+    def raw_copy(i: int, ctrl: np.ndarray) -> None:
+        sim.datas[i].ctrl[:] = ctrl[i]
+        mujoco.mj_step(sim.models[i], sim.datas[i], nstep=sub)
+
+    for k, ctrl in enumerate(ctrl_log):
+        if k == 2:
+            t0 = time.perf_counter()
+        sim._map(lambda i, c=ctrl: raw_copy(i, c))
+    raw = num_envs * steps / (time.perf_counter() - t0)
+    sim.close()
+    return batched, raw
 
 
 def main() -> None:
@@ -49,10 +73,7 @@ def main() -> None:
     for name in args.tasks:
         row = {}
         for threads in (1, 2):
-            sim = BatchedSim(name, num_envs=args.num_envs, seed=0, threads=threads)
-            raw = measure(sim, args.steps, raw=True)
-            batched = measure(sim, args.steps, raw=False)
-            sim.close()
+            batched, raw = measure(name, args.num_envs, threads, args.steps)
             row[f"threads{threads}"] = {"batched": batched, "raw": raw, "ratio": batched / raw}
             print(f"{name:<12} {threads:>3} {batched:>9.0f} {raw:>9.0f} {batched / raw:>11.2f}")
         row["thread_speedup_batched"] = row["threads2"]["batched"] / row["threads1"]["batched"]
