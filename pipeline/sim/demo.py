@@ -101,7 +101,7 @@ def _try_render(sim: BatchedSim) -> np.ndarray | None:
     task = sim.task
     kw = {}
     if task.name == "box_push":
-        kw = dict(lookat=(0.0, 0.0, 0.0), distance=12.0, azimuth=270.0, elevation=-55.0)
+        kw = dict(lookat=(0.0, 0.0, 0.0), distance=12.0, azimuth=90.0, elevation=-55.0)
     try:
         return render(sim.models[0], sim.datas[0], **kw)
     except RuntimeError as e:
