@@ -101,9 +101,8 @@ class Retrieval(HandArmTask):
         noise = cfg.place_noise + (cfg.dr.pose_noise_pos * 0.2 if cfg.dr.enabled else 0.0)
         xy = np.array([cx, cy]) + rng.uniform(-noise, noise, 2)
         yaw = rng.uniform(-cfg.yaw_noise, cfg.yaw_noise)
-        z = cfg.wall_thickness + cfg.cube_size / 2 * model.geom_size[self.target_geoms[0], 2] / (
-            cfg.cube_size / 2
-        )
+        # Half height from the (possibly randomised) geom, so the cube rests on the floor.
+        z = cfg.wall_thickness + model.geom_size[self.target_geoms[0], 2]
         q = self.target_qpos
         data.qpos[q : q + 3] = [xy[0], xy[1], z + 1e-4]
         data.qpos[q + 3 : q + 7] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
