@@ -13,7 +13,6 @@ import json
 import time
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import torch
 
@@ -43,16 +42,10 @@ def measure(task: str, num_envs: int, threads: int, steps: int) -> tuple[float, 
 
     sim = BatchedSim(task, num_envs=num_envs, seed=0, threads=threads)
     sim.reset()
-    sub = sim.cfg.substeps
-
-    def raw_copy(i: int, ctrl: np.ndarray) -> None:
-        sim.datas[i].ctrl[:] = ctrl[i]
-        mujoco.mj_step(sim.models[i], sim.datas[i], nstep=sub)
-
     for k, ctrl in enumerate(ctrl_log):
         if k == 2:
             t0 = time.perf_counter()
-        sim._map(lambda i, c=ctrl: raw_copy(i, c))
+        sim.raw_step(ctrl)
     raw = num_envs * steps / (time.perf_counter() - t0)
     sim.close()
     return batched, raw
@@ -62,6 +55,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--num-envs", type=int, default=64)
     p.add_argument("--steps", type=int, default=12, help="batched steps per measurement")
+    p.add_argument("--repeats", type=int, default=3, help="median over this many runs")
     p.add_argument("--tasks", nargs="*", default=sorted(TASKS))
     p.add_argument("--out", type=Path, default=Path("data/benchmarks/sim_throughput.json"))
     args = p.parse_args()
@@ -73,9 +67,13 @@ def main() -> None:
     for name in args.tasks:
         row = {}
         for threads in (1, 2):
-            batched, raw = measure(name, args.num_envs, threads, args.steps)
-            row[f"threads{threads}"] = {"batched": batched, "raw": raw, "ratio": batched / raw}
-            print(f"{name:<12} {threads:>3} {batched:>9.0f} {raw:>9.0f} {batched / raw:>11.2f}")
+            # This machine is noisy: repeat and keep the median of each figure.
+            runs = [measure(name, args.num_envs, threads, args.steps) for _ in range(args.repeats)]
+            batched = float(np.median([b for b, _ in runs]))
+            raw = float(np.median([r for _, r in runs]))
+            ratio = float(np.median([b / r for b, r in runs]))
+            row[f"threads{threads}"] = {"batched": batched, "raw": raw, "ratio": ratio}
+            print(f"{name:<12} {threads:>3} {batched:>9.0f} {raw:>9.0f} {ratio:>11.2f}")
         row["thread_speedup_batched"] = row["threads2"]["batched"] / row["threads1"]["batched"]
         row["thread_speedup_raw"] = row["threads2"]["raw"] / row["threads1"]["raw"]
         print(

@@ -9,7 +9,7 @@ is batched torch, so it moves to a GPU unchanged.
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -42,6 +42,29 @@ class StepResult:
     info: dict = field(default_factory=dict)
 
 
+class LazyGroup(Mapping):
+    """A read-only observation group whose costly entries are computed on first access.
+
+    The thunks capture that step's tensors, so a group read after later steps still holds the
+    values of the step that produced it.
+    """
+
+    def __init__(self, eager: dict[str, torch.Tensor], lazy: dict[str, Callable[[], torch.Tensor]]):
+        self._values = dict(eager)
+        self._lazy = dict(lazy)
+
+    def __getitem__(self, key: str) -> torch.Tensor:
+        if key not in self._values and key in self._lazy:
+            self._values[key] = self._lazy.pop(key)()
+        return self._values[key]
+
+    def __iter__(self):
+        return iter([*self._values, *self._lazy])
+
+    def __len__(self) -> int:
+        return len(self._values) + len(self._lazy)
+
+
 class BatchedSim:
     """N seeded copies of one task with auto-reset; `step` takes (N, A) actions in [-1, 1]."""
 
@@ -65,10 +88,12 @@ class BatchedSim:
         base = self.task.model
         self.models = [copy.deepcopy(base) for _ in range(n)]
         self.datas = [mujoco.MjData(m) for m in self.models]
-        self.controllers = [self.task.make_controller(m) for m in self.models]
+        self.controller = self.task.make_controller(base, n)
         self.rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(n)]
         self.layout = self.task.read_layout()
+        self.layout.shapes.update(self.controller.read_shapes())
         self.buf = self.layout.alloc(n)
+        self._ctrl = np.zeros((n, base.nu))
         self.goal = np.zeros((n, 7))
         self.size_scale = np.ones(n)
         self.steps = torch.zeros(n, dtype=torch.long)
@@ -78,6 +103,7 @@ class BatchedSim:
         self.surface_points = torch.as_tensor(np.array(surf.points), dtype=torch.float32)
         self.surface_normals = torch.as_tensor(np.array(surf.normals), dtype=torch.float32)
         self.surface_regions = torch.as_tensor(np.array(surf.regions), dtype=torch.long)
+        self._pts_sq = (self.surface_points**2).sum(-1)  # (M,)
         self.keypoint_finger = torch.as_tensor(self.task.kp_finger, dtype=torch.long)
         self.keypoint_is_tip = torch.as_tensor(self.task.kp_tip, dtype=torch.bool)
         self._unstable = np.zeros(n, dtype=bool)
@@ -120,25 +146,33 @@ class BatchedSim:
         if self.dr:
             self.size_scale[i] = self.task.randomize_copy(self.task.model, m, rng)
         self.goal[i] = self.task.reset_copy(m, d, rng)
-        self.controllers[i].reset(d)
+        self.controller.reset_copy(i, d)
         for w in _HEALTH_WARNINGS:
             d.warning[w].number = 0
-        self.task.read_copy(m, d, self.buf, i)
+        self.task.read_static(m, d, self.buf, i)
+        self._read(i)
 
-    def _step_copy(self, i: int, action: np.ndarray) -> None:
+    def _read(self, i: int) -> None:
         m, d = self.models[i], self.datas[i]
-        try:
-            self.controllers[i].apply(d, action)
-            mujoco.mj_step(m, d, nstep=self.cfg.substeps)
-        except (np.linalg.LinAlgError, FloatingPointError, ValueError):
-            self._unstable[i] = True
-            return
-        bad = any(d.warning[w].number > 0 for w in _HEALTH_WARNINGS)
-        finite = np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
-        if bad or not finite or (m.nv and np.abs(d.qacc).max() > self.cfg.max_qacc):
+        self.task.read_copy(m, d, self.buf, i)
+        self.controller.read_copy(m, d, self.buf, i)
+
+    def _step_copy(self, i: int) -> None:
+        # Only slices and C calls here: this runs with the GIL held except inside mj_step.
+        m, d = self.models[i], self.datas[i]
+        d.ctrl[:] = self._ctrl[i]
+        mujoco.mj_step(m, d, nstep=self.cfg.substeps)
+        w = d.warning
+        if (
+            w[mujoco.mjtWarning.mjWARN_BADQPOS].number
+            or w[mujoco.mjtWarning.mjWARN_BADQVEL].number
+            or w[mujoco.mjtWarning.mjWARN_BADQACC].number
+            or not np.isfinite(d.qacc).all()
+            or np.abs(d.qacc).max(initial=0.0) > self.cfg.max_qacc
+        ):
             self._unstable[i] = True
         else:
-            self.task.read_copy(m, d, self.buf, i)
+            self._read(i)
 
     # ----- batch ----------------------------------------------------------------------------
     def reset(self) -> StepResult:
@@ -156,48 +190,71 @@ class BatchedSim:
     def _reads(self) -> dict[str, torch.Tensor]:
         r = {k: torch.from_numpy(v).float() for k, v in self.buf.items()}
         r["goal_pose"] = torch.from_numpy(self.goal).float()
+        n = self.num_envs
+        r["obj_vel"] = self.task.velocities(r)[:, 0]
+        r["kp_normal"] = r["kp_xmat"].reshape(n, -1, 3, 3)[..., 2]  # site z axes
+        r["obstacles"] = torch.cat([r["obstacle_pos"], r["obstacle_size"], r["obstacle_mat"]], 2)
         return r
 
     def _observe(self) -> None:
-        """Batched observation groups from the current reads (torch)."""
+        """Batched keypoint-to-surface distances from the current reads (torch).
+
+        Distances are taken in each object's frame against the canonical points, so the
+        (N, M, 3) world surface is only built when a consumer asks for it (`explore`).
+        """
         r = self._reads()
         pose = r["obj_pose"]
         rot = quat_to_mat(pose[:, 3:])  # (N, 3, 3)
         scale = torch.from_numpy(self.size_scale).float()[:, None, None]
-        local = self.surface_points[None] * scale  # (N, M, 3)
-        surf = torch.einsum("nij,nmj->nmi", rot, local) + pose[:, None, :3]
-        normals = torch.einsum("nij,mj->nmi", rot, self.surface_normals)
-        dist, nearest = torch.cdist(r["kp_pos"], surf).min(dim=2)  # (N, L)
+        kp_obj = torch.einsum("nji,nlj->nli", rot, r["kp_pos"] - pose[:, None, :3]) / scale
+        n, L = kp_obj.shape[:2]
+        # |a - b|^2 = |a|^2 + (|b|^2 - 2 a.b): one (N*L, 3) x (3, M) product for all copies;
+        # |a|^2 is constant along M, so it is added after the minimum.
+        g = torch.addmm(self._pts_sq, kp_obj.reshape(n * L, 3), self.surface_points.T, alpha=-2.0)
+        d2 = g.amin(dim=1).reshape(n, L) + (kp_obj * kp_obj).sum(-1)
         self._obs = {
             "reads": r,
-            "surface_points": surf,
-            "surface_normals": normals,
-            "kp_dist": dist,
-            "kp_nearest": nearest,
+            "rot": rot,
+            "scale": scale,
+            "g": g,
+            "kp_dist": d2.clamp(min=0.0).sqrt() * scale[:, :, 0],
         }
 
     @property
-    def explore(self) -> dict[str, torch.Tensor]:
+    def explore(self) -> LazyGroup:
         """What exploration bonuses read (world frame, metres, newtons).
 
         keypoints (N, L, 3), keypoint_normals (N, L, 3), keypoint_force (N, L) contact force with
         the target, keypoint_distance (N, L) to the nearest surface point, keypoint_nearest
         (N, L) its index, surface_points / surface_normals (N, M, 3), object_pose (N, 7),
-        goal_pose (N, 7), obstacles (N, B, 10) boxes as centre, half sizes, quaternion.
+        goal_pose (N, 7), obstacles (N, B, 15) boxes as centre (3), half sizes (3) and
+        row-major rotation matrix (9). The last three are computed on first access.
         """
         o, r = self._obs, self._obs["reads"]
-        return {
+        n, L = r["kp_pos"].shape[:2]
+        pose, rot, scale, g = r["obj_pose"], o["rot"], o["scale"], o["g"]
+        pts, nrm = self.surface_points, self.surface_normals
+
+        def points() -> torch.Tensor:
+            return torch.einsum("nij,nmj->nmi", rot, pts[None] * scale) + pose[:, None, :3]
+
+        def normals() -> torch.Tensor:
+            return torch.einsum("nij,mj->nmi", rot, nrm)
+
+        def nearest() -> torch.Tensor:
+            return g.argmin(dim=1).reshape(n, L)
+
+        eager = {
             "keypoints": r["kp_pos"],
             "keypoint_normals": r["kp_normal"],
             "keypoint_force": r["kp_force"],
             "keypoint_distance": o["kp_dist"],
-            "keypoint_nearest": o["kp_nearest"],
-            "surface_points": o["surface_points"],
-            "surface_normals": o["surface_normals"],
-            "object_pose": r["obj_pose"],
+            "object_pose": pose,
             "goal_pose": r["goal_pose"],
             "obstacles": r["obstacles"],
         }
+        lazy = {"keypoint_nearest": nearest, "surface_points": points, "surface_normals": normals}
+        return LazyGroup(eager, lazy)
 
     def _result(self, reward, terms, success, terminated, truncated, info) -> StepResult:
         r = self._obs["reads"]
@@ -225,10 +282,11 @@ class BatchedSim:
                 f"action shape {tuple(a.shape)} != ({self.num_envs}, {self.task.action_dim})"
             )
         a = torch.nan_to_num(a, nan=0.0).clamp(-1.0, 1.0)
-        a_np = a.double().numpy()
         self._unstable[:] = False
+        # Phase: actuator targets for every copy at once (IK included), from the last reads.
+        self._ctrl = self.controller.compute(self.buf, a.double().numpy())
         # Phase: physics and per-copy reads, in the worker threads.
-        self._map(lambda i: self._step_copy(i, a_np[i]))
+        self._map(self._step_copy)
         unstable = torch.from_numpy(self._unstable.copy())
         if unstable.any():
             # Their reads are stale or garbage: reset now so the rewards below see sane values.
@@ -268,6 +326,12 @@ class BatchedSim:
             self._observe()
         return self._result(reward, terms, success, terminated, truncated, info)
 
-    def raw_step(self) -> None:
-        """Physics only (no controller, reads, observations or rewards): the benchmark baseline."""
-        self._map(lambda i: mujoco.mj_step(self.models[i], self.datas[i], nstep=self.cfg.substeps))
+    def raw_step(self, ctrl: np.ndarray | None = None) -> None:
+        """Physics only, optionally with (N, nu) actuator targets: the benchmark's baseline."""
+
+        def one(i: int) -> None:
+            if ctrl is not None:
+                self.datas[i].ctrl[:] = ctrl[i]
+            mujoco.mj_step(self.models[i], self.datas[i], nstep=self.cfg.substeps)
+
+        self._map(one)

@@ -117,6 +117,32 @@ class DiffIK:
         return q, err
 
 
+def rotvec_to_mat_batch(v: np.ndarray) -> np.ndarray:
+    """(N, 3) rotation vectors -> (N, 3, 3) rotation matrices (Rodrigues)."""
+    angle = np.linalg.norm(v, axis=-1)
+    safe = np.where(angle < 1e-12, 1.0, angle)
+    k = v / safe[:, None]
+    kx = np.zeros((len(v), 3, 3))
+    kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    kx[:, 1, 0], kx[:, 2, 0], kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+    return np.eye(3) + s * kx + (1 - c) * kx @ kx
+
+
+def mat_to_rotvec_batch(r: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotation matrices -> (N, 3) rotation vectors (log map, robust near 0 and pi)."""
+    cos = np.clip((np.trace(r, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    angle = np.arccos(cos)
+    vee = np.stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], 1)
+    sin = np.sin(angle)
+    small = sin < 1e-6
+    out = vee * (angle / np.where(small, 1.0, 2 * sin))[:, None]
+    out[small & (angle < 1.0)] = 0.5 * vee[small & (angle < 1.0)]  # angle ~ 0: first order
+    for i in np.flatnonzero(small & (angle >= 1.0)):  # angle ~ pi: axis from R + I
+        out[i] = mat_to_rotvec(r[i])
+    return out
+
+
 @dataclass(frozen=True)
 class ArmHandActionConfig:
     """Scales of the teacher's action (each component in [-1, 1])."""
@@ -126,10 +152,17 @@ class ArmHandActionConfig:
     hand_scale: float = 0.15  # rad of hand joint-target change per control step
     max_lead_pos: float = 0.04  # m the commanded flange pose may lead the measured one
     max_lead_rot: float = 0.3  # rad, same for orientation (anti-windup when blocked)
+    damping: float = 0.02  # damped least squares
+    max_joint_step: float = 0.2  # rad of arm joint-target change per control step
 
 
 class ArmHandController:
-    """Action (22,) = delta flange pose (6) + delta hand joint targets (16) -> data.ctrl."""
+    """Batched: action (N, 22) = delta flange pose (6) + delta hand joint targets (16) -> ctrl.
+
+    Per copy (worker threads) it only reads the flange pose and the flange Jacobian that
+    MuJoCo computed during the last step; the targets and the damped-least-squares solve run
+    for all copies at once: one (N, 6, 6) solve instead of N Python-level ones.
+    """
 
     action_dim = 22
 
@@ -137,62 +170,97 @@ class ArmHandController:
         self,
         model: mujoco.MjModel,
         index: RobotIndex,
+        n: int,
         cfg: ArmHandActionConfig | None = None,
-        ik: IKConfig | None = None,
     ):
         self.index = index
         self.cfg = cfg or ArmHandActionConfig()
-        self.ik = DiffIK(model, index, ik)
-        self.target_pos = np.zeros(3)
-        self.target_mat = np.eye(3)
+        self.nu = model.nu
+        self.ctrl = np.zeros((n, model.nu))
+        self.target_pos = np.zeros((n, 3))
+        self.target_mat = np.tile(np.eye(3), (n, 1, 1))
+        self._jacp = [np.zeros((3, model.nv)) for _ in range(n)]
+        self._jacr = [np.zeros((3, model.nv)) for _ in range(n)]
 
-    def reset(self, data: mujoco.MjData) -> None:
-        """Anchor the commanded flange pose at the measured one (after a reset)."""
-        s = self.index.flange_site
-        self.target_pos = data.site_xpos[s].copy()
-        self.target_mat = data.site_xmat[s].reshape(3, 3).copy()
+    def read_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Per-copy reads the controller needs."""
+        return {"flange_pos": (3,), "flange_mat": (3, 3), "flange_jac": (6, 7), "arm_qm": (7,)}
 
-    def apply(self, data: mujoco.MjData, action: np.ndarray) -> None:
-        """Write actuator targets for one control step; action components are clipped to [-1, 1]."""
-        a = np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0)
-        idx, cfg = self.index, self.cfg
+    def read_copy(self, model: mujoco.MjModel, data: mujoco.MjData, buf: dict, i: int) -> None:
+        """Flange pose and Jacobian from MuJoCo's last forward pass (no extra kinematics)."""
+        idx = self.index
         s = idx.flange_site
-        # The commanded pose integrates the deltas (a zero action holds the pose exactly, where
-        # "measured + delta" would drift with the servo lag), but may only lead the measured
-        # pose by a bounded amount, so it never winds up while the hand is blocked.
-        pos = data.site_xpos[s]
-        mat = data.site_xmat[s].reshape(3, 3)
-        target_pos = self.target_pos + cfg.pos_scale * a[:3]
-        lead = target_pos - pos
-        dist = np.linalg.norm(lead)
-        if dist > cfg.max_lead_pos:
-            target_pos = pos + lead * (cfg.max_lead_pos / dist)
-        target_mat = rotvec_to_mat(cfg.rot_scale * a[3:6]) @ self.target_mat
-        lead_rot = mat_to_rotvec(target_mat @ mat.T)
-        ang = np.linalg.norm(lead_rot)
-        if ang > cfg.max_lead_rot:
-            target_mat = rotvec_to_mat(lead_rot * (cfg.max_lead_rot / ang)) @ mat
-        self.target_pos, self.target_mat = target_pos, target_mat
-        q_cmd = data.ctrl[idx.arm_act]
-        q, _ = self.ik.solve(q_cmd, target_pos, target_mat, iters=self.ik.cfg.control_iters)
-        data.ctrl[idx.arm_act] = q
-        hand = data.ctrl[idx.hand_act] + cfg.hand_scale * a[6:22]
-        data.ctrl[idx.hand_act] = np.clip(hand, idx.hand_range[:, 0], idx.hand_range[:, 1])
+        buf["flange_pos"][i] = data.site_xpos[s]
+        buf["flange_mat"][i] = data.site_xmat[s].reshape(3, 3)
+        jp, jr = self._jacp[i], self._jacr[i]
+        mujoco.mj_jacSite(model, data, jp, jr, s)
+        buf["flange_jac"][i, :3] = jp[:, idx.arm_dof]
+        buf["flange_jac"][i, 3:] = jr[:, idx.arm_dof]
+        buf["arm_qm"][i] = data.qpos[idx.arm_qpos]
+
+    def reset_copy(self, i: int, data: mujoco.MjData) -> None:
+        """Anchor copy i's commanded pose and targets at its current state."""
+        s = self.index.flange_site
+        self.target_pos[i] = data.site_xpos[s]
+        self.target_mat[i] = data.site_xmat[s].reshape(3, 3)
+        self.ctrl[i] = data.ctrl
+
+    def compute(self, buf: dict, action: np.ndarray) -> np.ndarray:
+        """(N, nu) actuator targets for one control step from (N, 22) actions in [-1, 1]."""
+        a = np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0)
+        cfg, idx = self.cfg, self.index
+        pos, mat = buf["flange_pos"], buf["flange_mat"]
+        # The commanded pose integrates the deltas (a zero action holds the pose exactly), but
+        # may only lead the measured pose by a bounded amount: no wind-up while blocked.
+        tp = self.target_pos + cfg.pos_scale * a[:, :3]
+        lead = tp - pos
+        dist = np.linalg.norm(lead, axis=1, keepdims=True)
+        tp = np.where(
+            dist > cfg.max_lead_pos, pos + lead * (cfg.max_lead_pos / np.maximum(dist, 1e-12)), tp
+        )
+        tm = rotvec_to_mat_batch(cfg.rot_scale * a[:, 3:6]) @ self.target_mat
+        lead_rot = mat_to_rotvec_batch(tm @ np.swapaxes(mat, 1, 2))
+        ang = np.linalg.norm(lead_rot, axis=1)
+        over = ang > cfg.max_lead_rot
+        if over.any():
+            clipped = lead_rot[over] * (cfg.max_lead_rot / ang[over])[:, None]
+            tm[over] = rotvec_to_mat_batch(clipped) @ mat[over]
+            lead_rot[over] = clipped
+        self.target_pos, self.target_mat = tp, tm
+        # One damped-least-squares step from the measured joints towards the commanded pose.
+        err = np.concatenate([tp - pos, lead_rot], axis=1)
+        dq = dls_step(buf["flange_jac"], err, cfg.damping)
+        big = np.abs(dq).max(axis=1, keepdims=True) / cfg.max_joint_step
+        dq = dq / np.maximum(big, 1.0)
+        q = np.clip(buf["arm_qm"] + dq, idx.arm_range[:, 0], idx.arm_range[:, 1])
+        self.ctrl[:, idx.arm_act] = q
+        hand = self.ctrl[:, idx.hand_act] + cfg.hand_scale * a[:, 6:22]
+        self.ctrl[:, idx.hand_act] = np.clip(hand, idx.hand_range[:, 0], idx.hand_range[:, 1])
+        return self.ctrl
 
 
 class HandOnlyController:
-    """Action (16,) in [-1, 1] = absolute hand joint targets over their ranges; wrist fixed."""
+    """Batched: action (N, 16) in [-1, 1] = absolute hand joint targets over their ranges."""
 
     action_dim = 16
 
-    def __init__(self, model: mujoco.MjModel, index: RobotIndex):
+    def __init__(self, model: mujoco.MjModel, index: RobotIndex, n: int):
         self.index = index
+        self.ctrl = np.zeros((n, model.nu))
 
-    def reset(self, data: mujoco.MjData) -> None:
-        """Nothing to anchor: targets are absolute."""
+    def read_shapes(self) -> dict[str, tuple[int, ...]]:
+        return {}
 
-    def apply(self, data: mujoco.MjData, action: np.ndarray) -> None:
+    def read_copy(self, model, data, buf, i) -> None:
+        """Nothing to read: targets are absolute."""
+
+    def reset_copy(self, i: int, data: mujoco.MjData) -> None:
+        """Keep the arm's targets as they are after the reset."""
+        self.ctrl[i] = data.ctrl
+
+    def compute(self, buf: dict, action: np.ndarray) -> np.ndarray:
         """Map [-1, 1] linearly onto each hand joint's range; the arm holds its targets."""
         a = np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0)
         lo, hi = self.index.hand_range[:, 0], self.index.hand_range[:, 1]
-        data.ctrl[self.index.hand_act] = lo + (a + 1.0) * 0.5 * (hi - lo)
+        self.ctrl[:, self.index.hand_act] = lo + (a + 1.0) * 0.5 * (hi - lo)
+        return self.ctrl

@@ -110,43 +110,73 @@ def test_ik_respects_joint_limits_for_unreachable_targets(robot):
     assert np.linalg.norm(err[:3]) > 1.0  # it reports that it did not get there
 
 
+def _step(model, data, ctrl, action, substeps=20):
+    buf = {k: np.zeros((1, *shape)) for k, shape in ctrl.read_shapes().items()}
+    ctrl.read_copy(model, data, buf, 0)
+    data.ctrl[:] = ctrl.compute(buf, action[None])[0]
+    mujoco.mj_step(model, data, nstep=substeps)
+
+
 def test_delta_pose_action_moves_the_flange(robot):
     model, idx, _ = robot
     data = mujoco.MjData(model)
     data.qpos[idx.arm_qpos] = XARM7_HOME
     data.ctrl[idx.arm_act] = XARM7_HOME
     mujoco.mj_forward(model, data)
-    ctrl = ArmHandController(model, idx)
-    ctrl.reset(data)
+    ctrl = ArmHandController(model, idx, 1)
+    ctrl.reset_copy(0, data)
     start = data.site_xpos[idx.flange_site].copy()
+    start_mat = data.site_xmat[idx.flange_site].reshape(3, 3).copy()
     action = np.zeros(22)
     action[0] = 1.0  # +x at full scale for 10 control steps
     for k in range(15):
         if k == 10:
             action[:] = 0.0  # then hold: the servos settle on the commanded pose
-        ctrl.apply(data, action)
-        mujoco.mj_step(model, data, nstep=20)
+        _step(model, data, ctrl, action)
     moved = data.site_xpos[idx.flange_site] - start
     expected = 10 * ctrl.cfg.pos_scale
     assert moved[0] == pytest.approx(expected, abs=0.02)
     assert abs(moved[1]) < 0.01 and abs(moved[2]) < 0.015
-    assert np.linalg.norm(data.site_xpos[idx.flange_site] - ctrl.target_pos) < 0.005
+    assert np.linalg.norm(data.site_xpos[idx.flange_site] - ctrl.target_pos[0]) < 0.005
+    # Orientation held while translating.
+    rot = data.site_xmat[idx.flange_site].reshape(3, 3)
+    assert np.degrees(np.arccos(np.clip((np.trace(rot.T @ start_mat) - 1) / 2, -1, 1))) < 2.0
     # Hand deltas accumulate on the targets and stay inside the joint range.
     action[:] = 0
     action[6:] = 1.0
     for _ in range(40):
-        ctrl.apply(data, action)
+        _step(model, data, ctrl, action, substeps=1)
     assert np.allclose(data.ctrl[idx.hand_act], idx.hand_range[:, 1])
+
+
+def test_batched_rotation_helpers_match_the_single_ones():
+    from pipeline.sim.ik import (
+        mat_to_rotvec,
+        mat_to_rotvec_batch,
+        rotvec_to_mat,
+        rotvec_to_mat_batch,
+    )
+
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(50, 3))
+    v[:5] *= 1e-9  # near zero
+    v[5:10] *= (np.pi - 1e-7) / np.linalg.norm(v[5:10], axis=1, keepdims=True)  # near pi
+    mats = rotvec_to_mat_batch(v)
+    for k in range(50):
+        assert np.allclose(mats[k], rotvec_to_mat(v[k]), atol=1e-9)
+    back = mat_to_rotvec_batch(mats)
+    assert np.allclose(rotvec_to_mat_batch(back), mats, atol=1e-6)
+    for k in range(10, 50):
+        assert np.allclose(back[k], mat_to_rotvec(mats[k]), atol=1e-6)
 
 
 def test_hand_only_controller_maps_to_joint_range(robot):
     model, idx, _ = robot
-    data = mujoco.MjData(model)
-    c = HandOnlyController(model, idx)
-    c.apply(data, -np.ones(16))
-    assert np.allclose(data.ctrl[idx.hand_act], idx.hand_range[:, 0])
-    c.apply(data, np.ones(16))
-    assert np.allclose(data.ctrl[idx.hand_act], idx.hand_range[:, 1])
+    c = HandOnlyController(model, idx, 1)
+    lo = c.compute({}, -np.ones((1, 16)))[0, idx.hand_act]
+    assert np.allclose(lo, idx.hand_range[:, 0])
+    hi = c.compute({}, np.ones((1, 16)))[0, idx.hand_act]
+    assert np.allclose(hi, idx.hand_range[:, 1])
 
 
 def test_builders_refuse_degree_specs():

@@ -28,7 +28,7 @@ def test_task_steps_with_random_actions_and_keeps_declared_shapes(name):
     assert ex["keypoint_force"].shape == ex["keypoint_distance"].shape == (n, L)
     assert ex["surface_points"].shape == (n, M, 3)
     assert ex["object_pose"].shape == ex["goal_pose"].shape == (n, 7)
-    assert ex["obstacles"].shape[-1] == 10
+    assert ex["obstacles"].shape[-1] == 15
     for v in ex.values():
         assert torch.isfinite(v.float()).all()
     assert torch.allclose(ex["keypoint_normals"].norm(dim=-1), torch.ones(n, L), atol=1e-4)
@@ -45,8 +45,26 @@ def test_surface_points_follow_the_object_pose():
     centroid = ex["surface_points"][0].mean(0)
     assert torch.allclose(centroid, ex["object_pose"][0, :3], atol=3e-3)
     d = ex["keypoint_distance"][0]
-    brute = torch.cdist(ex["keypoints"][0], ex["surface_points"][0]).min(1).values
-    assert torch.allclose(d, brute)
+    brute = torch.cdist(ex["keypoints"][0], ex["surface_points"][0]).min(1)
+    assert torch.allclose(d, brute.values, atol=1e-5)
+    assert torch.equal(ex["keypoint_nearest"][0], brute.indices)
+
+
+def test_explore_group_keeps_its_own_step_values():
+    from pipeline.sim.tasks.base import quat_to_mat
+
+    sim = BatchedSim("box_push", num_envs=2, seed=0, threads=1)
+    sim.reset()
+    kept = sim.step(torch.zeros(2, 2)).explore  # nothing read yet: lazy entries pending
+    pose = kept["object_pose"].clone()
+    for d in sim.datas:  # move the boxes before the next steps
+        d.qpos[sim.task.target_qpos] += 1.0
+    for _ in range(3):
+        sim.step(torch.zeros(2, 2))
+    assert not torch.allclose(sim.explore["object_pose"], pose)
+    expected = torch.einsum("nij,mj->nmi", quat_to_mat(pose[:, 3:]), sim.surface_points)
+    assert torch.allclose(kept["surface_points"], expected + pose[:, None, :3], atol=1e-5)
+    assert set(kept) >= {"surface_points", "keypoint_nearest", "keypoints"}
 
 
 def test_scripted_approach_registers_keypoint_contact_with_the_target():

@@ -147,6 +147,7 @@ class Task(ABC):
         if not isinstance(self.cfg, self.Config):
             raise TypeError(f"{self.name} needs a {self.Config.__name__}, got {type(self.cfg)}")
         spec = self.build_spec()
+        self.add_sensors(spec)
         self.spec = spec
         self.model = spec.compile()
         self._resolve(self.model)
@@ -161,6 +162,21 @@ class Task(ABC):
     @abstractmethod
     def build_spec(self) -> mujoco.MjSpec:
         """The task's scene as an MjSpec (robot, objects, obstacles)."""
+
+    def velocity_bodies(self) -> list[str]:
+        """Bodies whose frame velocities are read each step (MuJoCo sensors, computed in C)."""
+        return ["target"]
+
+    def add_sensors(self, spec: mujoco.MjSpec) -> None:
+        """Linear and angular velocity sensors of `velocity_bodies`, in that order."""
+        for b in self.velocity_bodies():
+            for kind in ("FRAMELINVEL", "FRAMEANGVEL"):
+                spec.add_sensor(
+                    name=f"{b}_{kind.lower()}",
+                    type=getattr(mujoco.mjtSensor, f"mjSENS_{kind}"),
+                    objtype=mujoco.mjtObj.mjOBJ_XBODY,
+                    objname=b,
+                )
 
     def _resolve(self, model: mujoco.MjModel) -> None:
         """Look up ids of the target, keypoints and contact groups after compiling."""
@@ -190,6 +206,8 @@ class Task(ABC):
         self.obstacle_geom_ids = np.array(
             [model.geom(n).id for n in self.obstacle_geoms()], dtype=np.int64
         )
+        self.velocity_body_ids = np.array([model.body(b).id for b in self.velocity_bodies()])
+        self.num_sensordata = model.nsensordata
 
     @abstractmethod
     def keypoint_site_names(self) -> list[str]:
@@ -225,20 +243,24 @@ class Task(ABC):
         """Put one copy in a fresh initial state; returns the goal pose (7,) wxyz."""
 
     @abstractmethod
-    def make_controller(self, model: mujoco.MjModel):
-        """A per-copy object with `apply(data, action)` writing data.ctrl."""
+    def make_controller(self, model: mujoco.MjModel, n: int):
+        """A batched controller for n copies: `read_shapes`, `read_copy(model, data, buf, i)`,
+        `reset_copy(i, data)` and `compute(buf, actions (N, A)) -> ctrl (N, nu)`."""
 
     def read_layout(self) -> ReadLayout:
         """Shapes of everything `read_copy` writes."""
         L, G = self.num_keypoints, len(self.contact_groups)
+        B = len(self.obstacle_geom_ids)
         shapes = {
             "kp_pos": (L, 3),
-            "kp_normal": (L, 3),
+            "kp_xmat": (L, 9),
             "kp_force": (L,),
             "obj_pose": (7,),
-            "obj_vel": (6,),
+            "sensors": (self.num_sensordata,),
             "target_contact": (G,),
-            "obstacles": (len(self.obstacle_geom_ids), 10),
+            "obstacle_pos": (B, 3),
+            "obstacle_mat": (B, 9),
+            "obstacle_size": (B, 3),
         }
         shapes.update(self.extra_read_shapes())
         return ReadLayout(shapes)
@@ -248,26 +270,22 @@ class Task(ABC):
         return {}
 
     def read_copy(self, model: mujoco.MjModel, data: mujoco.MjData, buf: dict, i: int) -> None:
-        """Read copy i's state into row i of the batch buffers."""
+        """Read copy i's state into row i of the batch buffers (slices only: the GIL is held)."""
         sites = self.kp_sites
         buf["kp_pos"][i] = data.site_xpos[sites]
-        buf["kp_normal"][i] = data.site_xmat[sites][:, [2, 5, 8]]
+        buf["kp_xmat"][i] = data.site_xmat[sites]
         buf["obj_pose"][i, :3] = data.xpos[self.target_body]
         buf["obj_pose"][i, 3:] = data.xquat[self.target_body]
-        vel = np.empty(6)
-        mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, self.target_body, vel, 0)
-        buf["obj_vel"][i, :3] = vel[3:]  # linear first, like every other velocity here
-        buf["obj_vel"][i, 3:] = vel[:3]
+        buf["sensors"][i] = data.sensordata
         ob = self.obstacle_geom_ids
-        if len(ob):
-            buf["obstacles"][i, :, :3] = data.geom_xpos[ob]
-            buf["obstacles"][i, :, 3:6] = model.geom_size[ob]
-            quats = np.empty((len(ob), 4))
-            for k, g in enumerate(ob):
-                mujoco.mju_mat2Quat(quats[k], data.geom_xmat[g])
-            buf["obstacles"][i, :, 6:] = quats
+        buf["obstacle_pos"][i] = data.geom_xpos[ob]
+        buf["obstacle_mat"][i] = data.geom_xmat[ob]
         self._read_contacts(model, data, buf, i)
         self.read_extra(model, data, buf, i)
+
+    def read_static(self, model: mujoco.MjModel, data: mujoco.MjData, buf: dict, i: int) -> None:
+        """Reads that change only at a reset (sizes after domain randomisation)."""
+        buf["obstacle_size"][i] = model.geom_size[self.obstacle_geom_ids]
 
     def _read_contacts(self, model, data, buf, i) -> None:
         # One vectorised pass over the active contacts, then mj_contactForce only for the few
@@ -356,6 +374,12 @@ class Task(ABC):
     @property
     def privileged_dim(self) -> int:
         return sum(self.privileged_layout().values())
+
+    def velocities(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(N, V, 6) [linear, angular] world-frame velocities of `velocity_bodies`."""
+        n = r["sensors"].shape[0]
+        v = len(self.velocity_body_ids)
+        return r["sensors"][:, : 6 * v].reshape(n, v, 6)
 
 
 @dataclass

@@ -44,21 +44,29 @@ class BoxPushConfig(TaskConfig):
 
 
 class BallController:
-    """Action (2,) in [-1, 1] = delta of the ball's planar position target."""
+    """Batched: action (N, 2) in [-1, 1] = delta of the ball's planar position target."""
 
     action_dim = 2
 
-    def __init__(self, qpos_adr: np.ndarray, act: np.ndarray, scale: float, limit: float):
-        self.qpos_adr, self.act, self.scale, self.limit = qpos_adr, act, scale, limit
+    def __init__(self, nu: int, n: int, act: np.ndarray, scale: float, limit: float):
+        self.ctrl = np.zeros((n, nu))
+        self.act, self.scale, self.limit = act, scale, limit
 
-    def reset(self, data: mujoco.MjData) -> None:
-        """Nothing to anchor: each step starts from the measured position."""
+    def read_shapes(self) -> dict[str, tuple[int, ...]]:
+        return {}
 
-    def apply(self, data: mujoco.MjData, action: np.ndarray) -> None:
-        """Move the target from the ball's measured position, within the arena."""
+    def read_copy(self, model, data, buf, i) -> None:
+        """Nothing beyond the task's reads (`ball_q`)."""
+
+    def reset_copy(self, i: int, data: mujoco.MjData) -> None:
+        """Start from the copy's targets after its reset."""
+        self.ctrl[i] = data.ctrl
+
+    def compute(self, buf: dict, action: np.ndarray) -> np.ndarray:
+        """Targets move from the ball's measured position, within the arena."""
         a = np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0)
-        target = data.qpos[self.qpos_adr] + self.scale * a
-        data.ctrl[self.act] = np.clip(target, -self.limit, self.limit)
+        self.ctrl[:, self.act] = np.clip(buf["ball_q"] + self.scale * a, -self.limit, self.limit)
+        return self.ctrl
 
 
 class BoxPush(Task):
@@ -174,8 +182,8 @@ class BoxPush(Task):
     def obstacle_geoms(self) -> list[str]:
         return ["wall"]
 
-    def make_controller(self, model: mujoco.MjModel) -> BallController:
-        return BallController(self.ball_qpos, self.ball_act, self.cfg.step_scale, self.arena)
+    def make_controller(self, model: mujoco.MjModel, n: int) -> BallController:
+        return BallController(model.nu, n, self.ball_act, self.cfg.step_scale, self.arena)
 
     def reset_copy(self, model, data, rng) -> np.ndarray:
         cfg = self.cfg

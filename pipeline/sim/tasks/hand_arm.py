@@ -8,13 +8,14 @@ the 23 joint positions: with delta joint targets a policy cannot act well withou
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
 import torch
 
-from pipeline.sim.ik import ArmHandActionConfig, ArmHandController, IKConfig
+from pipeline.sim.ik import ArmHandActionConfig, ArmHandController, DiffIK, IKConfig
 from pipeline.sim.robot import (
     SCENE_BIT,
     XARM7_HOME,
@@ -25,6 +26,8 @@ from pipeline.sim.robot import (
     base_spec,
 )
 from pipeline.sim.tasks.base import Task, TaskConfig
+
+DOWN = np.diag([1.0, -1.0, -1.0])  # flange z axis down, palm facing +x
 
 
 @dataclass(frozen=True)
@@ -71,18 +74,21 @@ class HandArmTask(Task):
 
     def _resolve(self, model: mujoco.MjModel) -> None:
         self.robot = RobotIndex.build(model, self.arm_names, self.hand_names)
+        self._ik_lock = threading.Lock()
         super()._resolve(model)
         self._start_q = self._solve_start(model)
         self.hand_link_geom = self.robot.geom_link
 
     def _solve_start(self, model: mujoco.MjModel) -> np.ndarray:
         """Arm joints that put the flange at the start pose, pointing down (solved once)."""
-        ctrl = ArmHandController(model, self.robot, ik=self.cfg.ik)
-        target_mat = np.diag([1.0, -1.0, -1.0])  # flange z down, palm facing +x
-        q, err = ctrl.ik.solve(np.array(XARM7_HOME), np.array(self.cfg.start_pos), target_mat)
+        self.ik = DiffIK(model, self.robot, self.cfg.ik)
+        q, err = self.ik.solve(np.array(XARM7_HOME), np.array(self.cfg.start_pos), DOWN)
         if np.linalg.norm(err[:3]) > 1e-3:
             raise ValueError(f"{self.name}: start_pos {self.cfg.start_pos} is not reachable")
         return q
+
+    def velocity_bodies(self) -> list[str]:
+        return ["target", self.hand_names.root_body, *self.hand_names.fingertip_bodies]
 
     def keypoint_site_names(self) -> list[str]:
         return list(self.hand_names.keypoint_sites)
@@ -94,16 +100,17 @@ class HandArmTask(Task):
         tips = set(self.hand_names.fingertip_bodies)
         return [s.removesuffix("_kp") in tips for s in self.hand_names.keypoint_sites]
 
-    def make_controller(self, model: mujoco.MjModel) -> ArmHandController:
-        return ArmHandController(model, self.robot, self.cfg.action, self.cfg.ik)
+    def make_controller(self, model: mujoco.MjModel, n: int) -> ArmHandController:
+        return ArmHandController(model, self.robot, n, self.cfg.action)
 
     def reset_robot(self, model: mujoco.MjModel, data: mujoco.MjData, rng) -> None:
         """Robot at the start pose (with position noise solved by IK), hand open, at rest."""
         idx = self.robot
-        ctrl = self.make_controller(model)
         noise = rng.uniform(-self.cfg.start_noise, self.cfg.start_noise, 3)
         target = np.array(self.cfg.start_pos) + noise
-        q, _ = ctrl.ik.solve(self._start_q, target, np.diag([1.0, -1.0, -1.0]), iters=50)
+        # The IK's scratch data is shared by the copies: solve under a lock.
+        with self._ik_lock:
+            q, _ = self.ik.solve(self._start_q, target, DOWN, iters=50)
         data.qpos[idx.arm_qpos] = q
         data.ctrl[idx.arm_act] = q
         hand = np.clip(np.array(self.cfg.hand_open), idx.hand_range[:, 0], idx.hand_range[:, 1])
@@ -116,9 +123,7 @@ class HandArmTask(Task):
             "arm_q": (7,),
             "hand_q": (16,),
             "palm_pose": (7,),
-            "palm_vel": (6,),
             "tip_pose": (4, 7),
-            "tip_vel": (4, 6),
             "tactile": (len(self.robot.link_bodies),),
             "non_target": (self.num_non_targets, 3),
         }
@@ -127,16 +132,10 @@ class HandArmTask(Task):
         idx = self.robot
         buf["arm_q"][i] = data.qpos[idx.arm_qpos]
         buf["hand_q"][i] = data.qpos[idx.hand_qpos]
-        vel = np.empty(6)
-        bodies = [idx.palm_body, *idx.fingertip_bodies]
-        for k, b in enumerate(bodies):
-            mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, int(b), vel, 0)
-            pose = np.concatenate([data.xpos[b], data.xquat[b]])
-            v = np.concatenate([vel[3:], vel[:3]])
-            if k == 0:
-                buf["palm_pose"][i], buf["palm_vel"][i] = pose, v
-            else:
-                buf["tip_pose"][i, k - 1], buf["tip_vel"][i, k - 1] = pose, v
+        buf["palm_pose"][i, :3] = data.xpos[idx.palm_body]
+        buf["palm_pose"][i, 3:] = data.xquat[idx.palm_body]
+        buf["tip_pose"][i, :, :3] = data.xpos[idx.fingertip_bodies]
+        buf["tip_pose"][i, :, 3:] = data.xquat[idx.fingertip_bodies]
         self.read_non_targets(model, data, buf, i)
 
     def read_non_targets(self, model, data, buf, i) -> None:
@@ -173,11 +172,12 @@ class HandArmTask(Task):
     def privileged(self, r: dict[str, torch.Tensor], prev_action: torch.Tensor) -> torch.Tensor:
         n = prev_action.shape[0]
         obj = r["obj_pose"][:, :3]
+        vel = self.velocities(r)  # target, palm, 4 fingertips
         parts = [
             r["palm_pose"],
-            r["palm_vel"],
+            vel[:, 1],
             r["tip_pose"].reshape(n, -1),
-            r["tip_vel"].reshape(n, -1),
+            vel[:, 2:6].reshape(n, -1),
             r["obj_pose"],
             r["obj_vel"],
             r["goal_pose"][:, :3],
