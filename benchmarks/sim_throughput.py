@@ -8,6 +8,7 @@ Targets on the 2-core machine: batched/raw >= 0.8, and 2 threads >= 1.7x one thr
 
 from __future__ import annotations
 
+import pipeline  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
 import argparse
 import json
 import time
@@ -54,8 +55,8 @@ def measure(task: str, num_envs: int, threads: int, steps: int) -> tuple[float, 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--num-envs", type=int, default=64)
-    p.add_argument("--steps", type=int, default=12, help="batched steps per measurement")
-    p.add_argument("--repeats", type=int, default=3, help="median over this many runs")
+    p.add_argument("--steps", type=int, default=20, help="batched steps per measurement")
+    p.add_argument("--repeats", type=int, default=5, help="median over this many runs")
     p.add_argument("--tasks", nargs="*", default=sorted(TASKS))
     p.add_argument("--out", type=Path, default=Path("data/benchmarks/sim_throughput.json"))
     args = p.parse_args()

@@ -188,37 +188,44 @@ class BatchedSim:
         return self._result(z, {}, f, f, f, {"unstable_resets": 0})
 
     def _reads(self) -> dict[str, torch.Tensor]:
-        r = {k: torch.from_numpy(v).float() for k, v in self.buf.items()}
+        r = {k: torch.from_numpy(v).float() for k, v in self.buf.items() if k != "sensors"}
+        r.update(self.task.sensors(torch.from_numpy(self.buf["sensors"]).float()))
         r["goal_pose"] = torch.from_numpy(self.goal).float()
-        n = self.num_envs
-        r["obj_vel"] = self.task.velocities(r)[:, 0]
-        r["kp_normal"] = r["kp_xmat"].reshape(n, -1, 3, 3)[..., 2]  # site z axes
+        r["obj_pose"] = torch.cat([r["obj_pos"], r["obj_quat"]], dim=1)
+        r["obj_vel"] = torch.cat([r["obj_linvel"], r["obj_angvel"]], dim=1)
         r["obstacles"] = torch.cat([r["obstacle_pos"], r["obstacle_size"], r["obstacle_mat"]], 2)
         return r
 
-    def _observe(self) -> None:
+    def _observe(self, ids: torch.Tensor | None = None) -> None:
         """Batched keypoint-to-surface distances from the current reads (torch).
 
         Distances are taken in each object's frame against the canonical points, so the
-        (N, M, 3) world surface is only built when a consumer asks for it (`explore`).
+        (N, M, 3) world surface is only built when a consumer asks for it (`explore`). With
+        `ids` (the copies just reset) only their rows are recomputed.
         """
         r = self._reads()
         pose = r["obj_pose"]
-        rot = quat_to_mat(pose[:, 3:])  # (N, 3, 3)
         scale = torch.from_numpy(self.size_scale).float()[:, None, None]
-        kp_obj = torch.einsum("nji,nlj->nli", rot, r["kp_pos"] - pose[:, None, :3]) / scale
+        if ids is None:
+            rot = quat_to_mat(pose[:, 3:])  # (N, 3, 3)
+            g, dist = self._distances(r["kp_pos"], pose, rot, scale)
+        else:
+            o = self._obs
+            rot, g, dist = o["rot"].clone(), o["g"].clone(), o["kp_dist"].clone()
+            rot[ids] = quat_to_mat(pose[ids, 3:])
+            g_ids, dist[ids] = self._distances(r["kp_pos"][ids], pose[ids], rot[ids], scale[ids])
+            g.view(self.num_envs, -1, g.shape[-1])[ids] = g_ids.view(len(ids), -1, g.shape[-1])
+        self._obs = {"reads": r, "rot": rot, "scale": scale, "g": g, "kp_dist": dist}
+
+    def _distances(self, kp, pose, rot, scale) -> tuple[torch.Tensor, torch.Tensor]:
+        """(n*L, M) partial squared distances and (n, L) keypoint-to-surface distances."""
+        kp_obj = torch.einsum("nji,nlj->nli", rot, kp - pose[:, None, :3]) / scale
         n, L = kp_obj.shape[:2]
-        # |a - b|^2 = |a|^2 + (|b|^2 - 2 a.b): one (N*L, 3) x (3, M) product for all copies;
+        # |a - b|^2 = |a|^2 + (|b|^2 - 2 a.b): one (n*L, 3) x (3, M) product for all copies;
         # |a|^2 is constant along M, so it is added after the minimum.
         g = torch.addmm(self._pts_sq, kp_obj.reshape(n * L, 3), self.surface_points.T, alpha=-2.0)
         d2 = g.amin(dim=1).reshape(n, L) + (kp_obj * kp_obj).sum(-1)
-        self._obs = {
-            "reads": r,
-            "rot": rot,
-            "scale": scale,
-            "g": g,
-            "kp_dist": d2.clamp(min=0.0).sqrt() * scale[:, :, 0],
-        }
+        return g, d2.clamp(min=0.0).sqrt() * scale[:, :, 0]
 
     @property
     def explore(self) -> LazyGroup:
@@ -284,7 +291,8 @@ class BatchedSim:
         a = torch.nan_to_num(a, nan=0.0).clamp(-1.0, 1.0)
         self._unstable[:] = False
         # Phase: actuator targets for every copy at once (IK included), from the last reads.
-        self._ctrl = self.controller.compute(self.buf, a.double().numpy())
+        reads = self.task.sensors(self.buf["sensors"], self.controller.sensor_keys) | self.buf
+        self._ctrl = self.controller.compute(reads, a.double().numpy())
         # Phase: physics and per-copy reads, in the worker threads.
         self._map(self._step_copy)
         unstable = torch.from_numpy(self._unstable.copy())
@@ -323,7 +331,7 @@ class BatchedSim:
             self.reward_state.reset(done, self.cfg)
             self.steps[done] = 0
             self.prev_action = torch.where(done[:, None], torch.zeros_like(a), a)
-            self._observe()
+            self._observe(torch.from_numpy(np.flatnonzero(done.numpy())))
         return self._result(reward, terms, success, terminated, truncated, info)
 
     def raw_step(self, ctrl: np.ndarray | None = None) -> None:

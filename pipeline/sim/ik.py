@@ -117,6 +117,19 @@ class DiffIK:
         return q, err
 
 
+def quat_to_mat_batch(q: np.ndarray) -> np.ndarray:
+    """(N, 4) wxyz unit quaternions -> (N, 3, 3) rotation matrices."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        axis=1,
+    ).reshape(-1, 3, 3)  # fmt: skip
+
+
 def rotvec_to_mat_batch(v: np.ndarray) -> np.ndarray:
     """(N, 3) rotation vectors -> (N, 3, 3) rotation matrices (Rodrigues)."""
     angle = np.linalg.norm(v, axis=-1)
@@ -165,6 +178,7 @@ class ArmHandController:
     """
 
     action_dim = 22
+    sensor_keys = ("flange_pos", "flange_quat", "arm_q")  # the task's sensors it reads
 
     def __init__(
         self,
@@ -183,20 +197,16 @@ class ArmHandController:
         self._jacr = [np.zeros((3, model.nv)) for _ in range(n)]
 
     def read_shapes(self) -> dict[str, tuple[int, ...]]:
-        """Per-copy reads the controller needs."""
-        return {"flange_pos": (3,), "flange_mat": (3, 3), "flange_jac": (6, 7), "arm_qm": (7,)}
+        """Per-copy reads the controller needs beyond the task's sensors."""
+        return {"flange_jac": (6, 7)}
 
     def read_copy(self, model: mujoco.MjModel, data: mujoco.MjData, buf: dict, i: int) -> None:
-        """Flange pose and Jacobian from MuJoCo's last forward pass (no extra kinematics)."""
+        """The flange Jacobian from MuJoCo's last forward pass (no extra kinematics)."""
         idx = self.index
-        s = idx.flange_site
-        buf["flange_pos"][i] = data.site_xpos[s]
-        buf["flange_mat"][i] = data.site_xmat[s].reshape(3, 3)
         jp, jr = self._jacp[i], self._jacr[i]
-        mujoco.mj_jacSite(model, data, jp, jr, s)
+        mujoco.mj_jacSite(model, data, jp, jr, idx.flange_site)
         buf["flange_jac"][i, :3] = jp[:, idx.arm_dof]
         buf["flange_jac"][i, 3:] = jr[:, idx.arm_dof]
-        buf["arm_qm"][i] = data.qpos[idx.arm_qpos]
 
     def reset_copy(self, i: int, data: mujoco.MjData) -> None:
         """Anchor copy i's commanded pose and targets at its current state."""
@@ -205,11 +215,11 @@ class ArmHandController:
         self.target_mat[i] = data.site_xmat[s].reshape(3, 3)
         self.ctrl[i] = data.ctrl
 
-    def compute(self, buf: dict, action: np.ndarray) -> np.ndarray:
+    def compute(self, reads: dict, action: np.ndarray) -> np.ndarray:
         """(N, nu) actuator targets for one control step from (N, 22) actions in [-1, 1]."""
         a = np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0)
         cfg, idx = self.cfg, self.index
-        pos, mat = buf["flange_pos"], buf["flange_mat"]
+        pos, mat = reads["flange_pos"], quat_to_mat_batch(reads["flange_quat"])
         # The commanded pose integrates the deltas (a zero action holds the pose exactly), but
         # may only lead the measured pose by a bounded amount: no wind-up while blocked.
         tp = self.target_pos + cfg.pos_scale * a[:, :3]
@@ -229,10 +239,10 @@ class ArmHandController:
         self.target_pos, self.target_mat = tp, tm
         # One damped-least-squares step from the measured joints towards the commanded pose.
         err = np.concatenate([tp - pos, lead_rot], axis=1)
-        dq = dls_step(buf["flange_jac"], err, cfg.damping)
+        dq = dls_step(reads["flange_jac"], err, cfg.damping)
         big = np.abs(dq).max(axis=1, keepdims=True) / cfg.max_joint_step
         dq = dq / np.maximum(big, 1.0)
-        q = np.clip(buf["arm_qm"] + dq, idx.arm_range[:, 0], idx.arm_range[:, 1])
+        q = np.clip(reads["arm_q"] + dq, idx.arm_range[:, 0], idx.arm_range[:, 1])
         self.ctrl[:, idx.arm_act] = q
         hand = self.ctrl[:, idx.hand_act] + cfg.hand_scale * a[:, 6:22]
         self.ctrl[:, idx.hand_act] = np.clip(hand, idx.hand_range[:, 0], idx.hand_range[:, 1])
@@ -243,6 +253,7 @@ class HandOnlyController:
     """Batched: action (N, 16) in [-1, 1] = absolute hand joint targets over their ranges."""
 
     action_dim = 16
+    sensor_keys = ()
 
     def __init__(self, model: mujoco.MjModel, index: RobotIndex, n: int):
         self.index = index

@@ -202,3 +202,35 @@ def test_goal_progress_is_gated_on_contact_and_success_needs_a_hold():
     assert succ == [False] * (cfg.success_hold_steps - 1) + [True]
     st.reset(torch.ones(1, dtype=torch.bool), cfg)
     assert int(st.hold) == 0 and float(st.goal_min) == pytest.approx(cfg.goal_init)
+
+
+def test_sensor_reads_agree_with_mjdata():
+    sim = BatchedSim("singulation", num_envs=2, seed=0, threads=1)
+    sim.reset()
+    r = sim._obs["reads"]
+    task, d = sim.task, sim.datas[1]
+    # Right after a reset (mj_forward) every read matches MjData exactly.
+    assert np.allclose(r["arm_q"][1], d.qpos[task.robot.arm_qpos], atol=1e-5)
+    assert np.allclose(r["hand_q"][1], d.qpos[task.robot.hand_qpos], atol=1e-5)
+    sim.step(torch.rand(2, 22) * 2 - 1)
+    r = sim._obs["reads"]
+    # After a step, positions come from the same forward pass as MjData's kinematics.
+    assert np.allclose(r["kp_pos"][1], d.site_xpos[task.kp_sites], atol=1e-5)
+    assert np.allclose(r["kp_normal"][1], d.site_xmat[task.kp_sites][:, [2, 5, 8]], atol=1e-5)
+    assert np.allclose(r["obj_pos"][1], d.xpos[task.target_body], atol=1e-5)
+    assert np.allclose(r["tip_pos"][1], d.xpos[task.robot.fingertip_bodies], atol=1e-5)
+
+
+def test_observations_after_auto_reset_match_a_full_recompute():
+    from pipeline.sim.tasks.box_push import BoxPush, BoxPushConfig
+
+    sim = BatchedSim(BoxPush(BoxPushConfig(episode_steps=3)), num_envs=3, seed=0, threads=1)
+    sim.reset()
+    sim.steps[1] = 1  # copy 1 finishes one step before the others
+    for _ in range(2):
+        res = sim.step(torch.rand(3, 2) * 2 - 1)
+    assert res.truncated.tolist() == [False, True, False]
+    partial = {k: sim._obs[k].clone() for k in ("kp_dist", "g", "rot")}
+    sim._observe()
+    for k, v in partial.items():
+        assert torch.allclose(v, sim._obs[k], atol=1e-6), k

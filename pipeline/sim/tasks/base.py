@@ -14,6 +14,7 @@ n_t = c_t * [d_goal <= d_thres] holds, and the success bonus once it has held fo
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -163,20 +164,57 @@ class Task(ABC):
     def build_spec(self) -> mujoco.MjSpec:
         """The task's scene as an MjSpec (robot, objects, obstacles)."""
 
-    def velocity_bodies(self) -> list[str]:
-        """Bodies whose frame velocities are read each step (MuJoCo sensors, computed in C)."""
-        return ["target"]
+    def sensor_groups(self) -> dict[str, list[tuple[str, str, str]]]:
+        """Per-step reads done by MuJoCo sensors (computed in C inside mj_step).
+
+        key -> [(sensor type, object type, object name), ...]; a key's sensors are stacked, so
+        `kp_pos` is (N, L, 3). Subclasses extend this dict.
+        """
+        kp = self.keypoint_site_names()
+        target = ("XBODY", "target")
+        return {
+            "kp_pos": [("FRAMEPOS", "SITE", s) for s in kp],
+            "kp_normal": [("FRAMEZAXIS", "SITE", s) for s in kp],
+            "obj_pos": [("FRAMEPOS", *target)],
+            "obj_quat": [("FRAMEQUAT", *target)],
+            "obj_linvel": [("FRAMELINVEL", *target)],
+            "obj_angvel": [("FRAMEANGVEL", *target)],
+        }
 
     def add_sensors(self, spec: mujoco.MjSpec) -> None:
-        """Linear and angular velocity sensors of `velocity_bodies`, in that order."""
-        for b in self.velocity_bodies():
-            for kind in ("FRAMELINVEL", "FRAMEANGVEL"):
+        """Add the sensors of `sensor_groups` to the scene, named `<key>/<j>`."""
+        for key, items in self.sensor_groups().items():
+            for j, (stype, otype, oname) in enumerate(items):
                 spec.add_sensor(
-                    name=f"{b}_{kind.lower()}",
-                    type=getattr(mujoco.mjtSensor, f"mjSENS_{kind}"),
-                    objtype=mujoco.mjtObj.mjOBJ_XBODY,
-                    objname=b,
+                    name=f"{key}/{j}",
+                    type=getattr(mujoco.mjtSensor, f"mjSENS_{stype}"),
+                    objtype=getattr(mujoco.mjtObj, f"mjOBJ_{otype}"),
+                    objname=oname,
                 )
+
+    def _resolve_sensors(self, model: mujoco.MjModel) -> None:
+        """key -> (indices into sensordata, per-copy shape)."""
+        self.sensor_index: dict[str, tuple[np.ndarray, tuple[int, ...]]] = {}
+        for key, items in self.sensor_groups().items():
+            ids = [model.sensor(f"{key}/{j}").id for j in range(len(items))]
+            (dim,) = {int(model.sensor_dim[k]) for k in ids}
+            idx = np.concatenate([np.arange(dim) + model.sensor_adr[k] for k in ids])
+            if len(ids) == 1:
+                shape: tuple[int, ...] = (dim,)
+            elif dim == 1:
+                shape = (len(ids),)
+            else:
+                shape = (len(ids), dim)
+            self.sensor_index[key] = (idx, shape)
+
+    def sensors(self, data, keys=None) -> dict:
+        """Split (N, nsensordata) readings (numpy or torch) into named (N, ...) arrays."""
+        n = data.shape[0]
+        out = {}
+        for key in self.sensor_index if keys is None else keys:
+            idx, shape = self.sensor_index[key]
+            out[key] = data[:, idx].reshape(n, *shape)
+        return out
 
     def _resolve(self, model: mujoco.MjModel) -> None:
         """Look up ids of the target, keypoints and contact groups after compiling."""
@@ -206,8 +244,9 @@ class Task(ABC):
         self.obstacle_geom_ids = np.array(
             [model.geom(n).id for n in self.obstacle_geoms()], dtype=np.int64
         )
-        self.velocity_body_ids = np.array([model.body(b).id for b in self.velocity_bodies()])
+        self._resolve_sensors(model)
         self.num_sensordata = model.nsensordata
+        self._build_contact_tables(model)
 
     @abstractmethod
     def keypoint_site_names(self) -> list[str]:
@@ -252,10 +291,7 @@ class Task(ABC):
         L, G = self.num_keypoints, len(self.contact_groups)
         B = len(self.obstacle_geom_ids)
         shapes = {
-            "kp_pos": (L, 3),
-            "kp_xmat": (L, 9),
             "kp_force": (L,),
-            "obj_pose": (7,),
             "sensors": (self.num_sensordata,),
             "target_contact": (G,),
             "obstacle_pos": (B, 3),
@@ -270,64 +306,81 @@ class Task(ABC):
         return {}
 
     def read_copy(self, model: mujoco.MjModel, data: mujoco.MjData, buf: dict, i: int) -> None:
-        """Read copy i's state into row i of the batch buffers (slices only: the GIL is held)."""
-        sites = self.kp_sites
-        buf["kp_pos"][i] = data.site_xpos[sites]
-        buf["kp_xmat"][i] = data.site_xmat[sites]
-        buf["obj_pose"][i, :3] = data.xpos[self.target_body]
-        buf["obj_pose"][i, 3:] = data.xquat[self.target_body]
+        """Read copy i's state into row i of the batch buffers (the GIL is held: keep it lean)."""
         buf["sensors"][i] = data.sensordata
+        self._read_contacts(model, data, buf, i)
+
+    def read_static(self, model: mujoco.MjModel, data: mujoco.MjData, buf: dict, i: int) -> None:
+        """Reads that change only at a reset: obstacle boxes (the clutter is placed at reset)."""
         ob = self.obstacle_geom_ids
         buf["obstacle_pos"][i] = data.geom_xpos[ob]
         buf["obstacle_mat"][i] = data.geom_xmat[ob]
-        self._read_contacts(model, data, buf, i)
-        self.read_extra(model, data, buf, i)
+        buf["obstacle_size"][i] = model.geom_size[ob]
 
-    def read_static(self, model: mujoco.MjModel, data: mujoco.MjData, buf: dict, i: int) -> None:
-        """Reads that change only at a reset (sizes after domain randomisation)."""
-        buf["obstacle_size"][i] = model.geom_size[self.obstacle_geom_ids]
+    def tactile_geom_links(self, model: mujoco.MjModel) -> np.ndarray | None:
+        """(ngeom,) tactile link index of each geom (-1: none), or None without tactile reads."""
+        return None
+
+    def _build_contact_tables(self, model: mujoco.MjModel) -> None:
+        """Geom-pair lookup tables, so a copy's contact pass is a few vectorised numpy ops."""
+        ng = model.ngeom
+        tg = self.target_geoms
+        # Bit k: the target touches contact group k.
+        self._pair_group = np.zeros((ng, ng), dtype=np.int64)
+        for k, ids in enumerate(self.contact_groups.values()):
+            for t in tg:
+                self._pair_group[t, ids] |= 1 << k
+                self._pair_group[ids, t] |= 1 << k
+        # Contacts whose force belongs to a keypoint: target against a keypoint-carrying link.
+        kp_geoms = np.flatnonzero(self._is_kp_body[model.geom_bodyid])
+        self._pair_kp = np.zeros((ng, ng), dtype=bool)
+        for t in tg:
+            self._pair_kp[t, kp_geoms] = True
+            self._pair_kp[kp_geoms, t] = True
+        # Bit l: tactile link l touches anything (robot-robot contacts are disabled).
+        links = self.tactile_geom_links(model)
+        self._num_tactile = 0 if links is None else int(links.max()) + 1
+        self._pair_tactile = np.zeros((ng, ng), dtype=np.int64)
+        if links is not None:
+            for g in np.flatnonzero(links >= 0):
+                self._pair_tactile[g, :] |= 1 << int(links[g])
+                self._pair_tactile[:, g] |= 1 << int(links[g])
+        self._group_bits = np.arange(len(self.contact_groups))
+        self._tactile_bits = np.arange(self._num_tactile)
+        self._single_kp = {b: int(k[0]) for b, k in self._body_kps.items() if len(k) == 1}
 
     def _read_contacts(self, model, data, buf, i) -> None:
-        # One vectorised pass over the active contacts, then mj_contactForce only for the few
-        # keypoint-link/target pairs whose force the exploration bonus needs.
         kp_force = buf["kp_force"][i]
         kp_force[:] = 0.0
-        tc = buf["target_contact"][i]
-        tc[:] = 0.0
-        self._contacts_extra_reset(buf, i)
         n = data.ncon
         if n == 0:
+            buf["target_contact"][i] = 0.0
+            if self._num_tactile:
+                buf["tactile"][i] = 0.0
             return
-        geom = data.contact.geom[:n]
+        geom = data.contact.geom
         g1, g2 = geom[:, 0], geom[:, 1]
-        t1, t2 = self._is_target_geom[g1], self._is_target_geom[g2]
-        other = np.where(t1, g2, g1)
-        with_target = t1 ^ t2
-        if with_target.any():
-            # Contacts of the target with each named group (table, walls, clutter, ...).
-            tc[:] = self._geom_group[:, other[with_target]].any(axis=1)
-            bodies = model.geom_bodyid[other]
-            on_kp = with_target & self._is_kp_body[bodies]
-            if on_kp.any():
-                f6 = np.empty(6)
-                pos = data.contact.pos[:n]
-                for c in np.flatnonzero(on_kp):
-                    mujoco.mj_contactForce(model, data, int(c), f6)
-                    mag = float(np.linalg.norm(f6[:3]))
-                    kps = self._body_kps[int(bodies[c])]
+        bits = np.bitwise_or.reduce(self._pair_group[g1, g2])
+        buf["target_contact"][i] = (bits >> self._group_bits) & 1
+        if self._num_tactile:
+            tbits = np.bitwise_or.reduce(self._pair_tactile[g1, g2])
+            buf["tactile"][i] = (tbits >> self._tactile_bits) & 1
+        kp_contacts = np.flatnonzero(self._pair_kp[g1, g2])
+        if len(kp_contacts):
+            f6 = np.empty(6)
+            for c in kp_contacts:
+                c = int(c)
+                mujoco.mj_contactForce(model, data, c, f6)
+                mag = math.sqrt(f6[0] * f6[0] + f6[1] * f6[1] + f6[2] * f6[2])
+                a, b = int(g1[c]), int(g2[c])
+                body = int(model.geom_bodyid[b if self._is_target_geom[a] else a])
+                near = self._single_kp.get(body)
+                if near is None:
                     # The contact belongs to the link's keypoint nearest to the contact point.
-                    near = kps[np.argmin(np.linalg.norm(buf["kp_pos"][i, kps] - pos[c], axis=1))]
-                    kp_force[near] += mag
-        self._contacts_extra(model, data, buf, i, g1, g2)
-
-    def _contacts_extra_reset(self, buf, i) -> None:
-        """Hook: clear task-specific contact reads before a copy's contact pass."""
-
-    def _contacts_extra(self, model, data, buf, i, g1, g2) -> None:
-        """Hook: task-specific contact reads (e.g. binary tactile per hand link)."""
-
-    def read_extra(self, model: mujoco.MjModel, data: mujoco.MjData, buf: dict, i: int) -> None:
-        """Hook: task-specific reads."""
+                    kps = self._body_kps[body]
+                    d = data.site_xpos[self.kp_sites[kps]] - data.contact.pos[c]
+                    near = int(kps[np.argmin((d * d).sum(axis=1))])
+                kp_force[near] += mag
 
     def randomize_copy(
         self, base: mujoco.MjModel, model: mujoco.MjModel, rng: np.random.Generator
@@ -374,12 +427,6 @@ class Task(ABC):
     @property
     def privileged_dim(self) -> int:
         return sum(self.privileged_layout().values())
-
-    def velocities(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
-        """(N, V, 6) [linear, angular] world-frame velocities of `velocity_bodies`."""
-        n = r["sensors"].shape[0]
-        v = len(self.velocity_body_ids)
-        return r["sensors"][:, : 6 * v].reshape(n, v, 6)
 
 
 @dataclass

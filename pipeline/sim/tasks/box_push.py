@@ -47,6 +47,7 @@ class BallController:
     """Batched: action (N, 2) in [-1, 1] = delta of the ball's planar position target."""
 
     action_dim = 2
+    sensor_keys = ("ball_q",)
 
     def __init__(self, nu: int, n: int, act: np.ndarray, scale: float, limit: float):
         self.ctrl = np.zeros((n, nu))
@@ -199,12 +200,12 @@ class BoxPush(Task):
         mujoco.mj_forward(model, data)
         return np.array([0.0, 0.0, cfg.box_side / 2, 1.0, 0.0, 0.0, 0.0])
 
-    def extra_read_shapes(self) -> dict[str, tuple[int, ...]]:
-        return {"ball_q": (2,), "ball_v": (2,)}
-
-    def read_extra(self, model, data, buf, i) -> None:
-        buf["ball_q"][i] = data.qpos[self.ball_qpos]
-        buf["ball_v"][i] = data.qvel[self.ball_dof]
+    def sensor_groups(self) -> dict[str, list[tuple[str, str, str]]]:
+        joints = ("ball_x", "ball_y")
+        return super().sensor_groups() | {
+            "ball_q": [("JOINTPOS", "JOINT", j) for j in joints],
+            "ball_v": [("JOINTVEL", "JOINT", j) for j in joints],
+        }
 
     def privileged_layout(self) -> dict[str, int]:
         return {

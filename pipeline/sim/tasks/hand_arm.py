@@ -77,7 +77,6 @@ class HandArmTask(Task):
         self._ik_lock = threading.Lock()
         super()._resolve(model)
         self._start_q = self._solve_start(model)
-        self.hand_link_geom = self.robot.geom_link
 
     def _solve_start(self, model: mujoco.MjModel) -> np.ndarray:
         """Arm joints that put the flange at the start pose, pointing down (solved once)."""
@@ -118,37 +117,41 @@ class HandArmTask(Task):
         data.ctrl[idx.hand_act] = hand
 
     # ----- reads ----------------------------------------------------------------------------
+    def sensor_groups(self) -> dict[str, list[tuple[str, str, str]]]:
+        names, arm = self.hand_names, self.arm_names
+        palm = [("XBODY", names.root_body)]
+        tips = [("XBODY", b) for b in names.fingertip_bodies]
+        flange = ("SITE", arm.flange_site)
+        return super().sensor_groups() | {
+            "arm_q": [("JOINTPOS", "JOINT", j) for j in arm.joints],
+            "hand_q": [("JOINTPOS", "JOINT", j) for j in names.joints],
+            "palm_pos": [("FRAMEPOS", *o) for o in palm],
+            "palm_quat": [("FRAMEQUAT", *o) for o in palm],
+            "palm_linvel": [("FRAMELINVEL", *o) for o in palm],
+            "palm_angvel": [("FRAMEANGVEL", *o) for o in palm],
+            "tip_pos": [("FRAMEPOS", *o) for o in tips],
+            "tip_quat": [("FRAMEQUAT", *o) for o in tips],
+            "tip_linvel": [("FRAMELINVEL", *o) for o in tips],
+            "tip_angvel": [("FRAMEANGVEL", *o) for o in tips],
+            "flange_pos": [("FRAMEPOS", *flange)],
+            "flange_quat": [("FRAMEQUAT", *flange)],
+        }
+
     def extra_read_shapes(self) -> dict[str, tuple[int, ...]]:
         return {
-            "arm_q": (7,),
-            "hand_q": (16,),
-            "palm_pose": (7,),
-            "tip_pose": (4, 7),
             "tactile": (len(self.robot.link_bodies),),
             "non_target": (self.num_non_targets, 3),
         }
 
-    def read_extra(self, model, data, buf, i) -> None:
-        idx = self.robot
-        buf["arm_q"][i] = data.qpos[idx.arm_qpos]
-        buf["hand_q"][i] = data.qpos[idx.hand_qpos]
-        buf["palm_pose"][i, :3] = data.xpos[idx.palm_body]
-        buf["palm_pose"][i, 3:] = data.xquat[idx.palm_body]
-        buf["tip_pose"][i, :, :3] = data.xpos[idx.fingertip_bodies]
-        buf["tip_pose"][i, :, 3:] = data.xquat[idx.fingertip_bodies]
+    def read_static(self, model, data, buf, i) -> None:
+        super().read_static(model, data, buf, i)
         self.read_non_targets(model, data, buf, i)
 
     def read_non_targets(self, model, data, buf, i) -> None:
-        """Hook: positions of the fixed clutter (singulation's other books)."""
+        """Hook: positions of the fixed clutter (singulation's other books), set at reset."""
 
-    def _contacts_extra_reset(self, buf, i) -> None:
-        buf["tactile"][i] = 0.0
-
-    def _contacts_extra(self, model, data, buf, i, g1, g2) -> None:
-        # Robot-robot contacts are disabled, so any contact of a hand link is with the scene.
-        l1, l2 = self.hand_link_geom[g1], self.hand_link_geom[g2]
-        links = np.concatenate([l1[l1 >= 0], l2[l2 >= 0]])
-        buf["tactile"][i, links] = 1.0
+    def tactile_geom_links(self, model: mujoco.MjModel) -> np.ndarray:
+        return self.robot.geom_link
 
     # ----- batch ----------------------------------------------------------------------------
     def privileged_layout(self) -> dict[str, int]:
@@ -171,20 +174,21 @@ class HandArmTask(Task):
 
     def privileged(self, r: dict[str, torch.Tensor], prev_action: torch.Tensor) -> torch.Tensor:
         n = prev_action.shape[0]
-        obj = r["obj_pose"][:, :3]
-        vel = self.velocities(r)  # target, palm, 4 fingertips
+        obj = r["obj_pos"]
         parts = [
-            r["palm_pose"],
-            vel[:, 1],
-            r["tip_pose"].reshape(n, -1),
-            vel[:, 2:6].reshape(n, -1),
+            r["palm_pos"],
+            r["palm_quat"],
+            r["palm_linvel"],
+            r["palm_angvel"],
+            torch.cat([r["tip_pos"], r["tip_quat"]], dim=2).reshape(n, -1),
+            torch.cat([r["tip_linvel"], r["tip_angvel"]], dim=2).reshape(n, -1),
             r["obj_pose"],
             r["obj_vel"],
             r["goal_pose"][:, :3],
             r["non_target"].reshape(n, -1),
-            r["palm_pose"][:, :3] - obj,
+            r["palm_pos"] - obj,
             r["goal_pose"][:, :3] - obj,
-            (r["tip_pose"][:, :, :3] - obj[:, None]).reshape(n, -1),
+            (r["tip_pos"] - obj[:, None]).reshape(n, -1),
             r["tactile"],
             r["arm_q"],
             r["hand_q"],
