@@ -18,8 +18,11 @@ import numpy as np
 import torch
 
 from pipeline.sim.tasks import Task, make_task
-from pipeline.sim.tasks.base import RewardState, quat_to_mat, reward_terms, weighted_reward
+from pipeline.sim.tasks.base import RewardState, reward_terms, weighted_reward
 
+_BADQPOS = int(mujoco.mjtWarning.mjWARN_BADQPOS)
+_BADQVEL = int(mujoco.mjtWarning.mjWARN_BADQVEL)
+_BADQACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
 _HEALTH_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQPOS,
     mujoco.mjtWarning.mjWARN_BADQVEL,
@@ -84,7 +87,9 @@ class BatchedSim:
         self.dr = self.cfg.dr.enabled if domain_randomization is None else domain_randomization
         self.threads = max(1, min(threads or 2, n))
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
-        self._chunks = np.array_split(np.arange(n), self.threads)
+        self._all_ids = list(range(n))
+        self._qacc = self.cfg.max_qacc
+        self._substeps = self.cfg.substeps
         base = self.task.model
         self.models = [copy.deepcopy(base) for _ in range(n)]
         self.datas = [mujoco.MjData(m) for m in self.models]
@@ -111,22 +116,25 @@ class BatchedSim:
 
     # ----- threads --------------------------------------------------------------------------
     def _map(self, fn: Callable[[int], None], ids: np.ndarray | None = None) -> None:
-        """Run fn(i) for every copy id, split across the worker threads."""
-        if ids is None:
-            chunks = self._chunks
-        else:
-            chunks = [c for c in np.array_split(ids, self.threads) if len(c)]
+        """Run fn(i) for every copy id on the worker threads.
 
-        def run(chunk: np.ndarray) -> None:
-            for i in chunk:
-                fn(int(i))
+        Workers pull the next id from one shared iterator (its `next` is atomic under the GIL),
+        so a thread whose copies are cheap (no contacts) takes more of them: static chunks
+        left one core idle while the other finished the contact-heavy copies.
+        """
+        todo = self._all_ids if ids is None else [int(i) for i in ids]
+        if self._pool is None or len(todo) <= 1:
+            for i in todo:
+                fn(i)
+            return
+        it = iter(todo)
 
-        if self._pool is None or len(chunks) <= 1:
-            for c in chunks:
-                run(c)
-        else:
-            for f in [self._pool.submit(run, c) for c in chunks]:
-                f.result()
+        def run() -> None:
+            for i in it:
+                fn(i)
+
+        for f in [self._pool.submit(run) for _ in range(self.threads)]:
+            f.result()
 
     def close(self) -> None:
         """Stop the worker threads."""
@@ -161,15 +169,10 @@ class BatchedSim:
         # Only slices and C calls here: this runs with the GIL held except inside mj_step.
         m, d = self.models[i], self.datas[i]
         d.ctrl[:] = self._ctrl[i]
-        mujoco.mj_step(m, d, nstep=self.cfg.substeps)
-        w = d.warning
-        if (
-            w[mujoco.mjtWarning.mjWARN_BADQPOS].number
-            or w[mujoco.mjtWarning.mjWARN_BADQVEL].number
-            or w[mujoco.mjtWarning.mjWARN_BADQACC].number
-            or not np.isfinite(d.qacc).all()
-            or np.abs(d.qacc).max(initial=0.0) > self.cfg.max_qacc
-        ):
+        mujoco.mj_step(m, d, nstep=self._substeps)
+        w = d.warning.number  # MuJoCo flags (and resets) NaN/huge qpos, qvel, qacc itself
+        # `not (x <= limit)` is also true for NaN.
+        if w[_BADQPOS] or w[_BADQVEL] or w[_BADQACC] or not np.abs(d.qacc).max() <= self._qacc:
             self._unstable[i] = True
         else:
             self._read(i)
@@ -207,12 +210,12 @@ class BatchedSim:
         pose = r["obj_pose"]
         scale = torch.from_numpy(self.size_scale).float()[:, None, None]
         if ids is None:
-            rot = quat_to_mat(pose[:, 3:])  # (N, 3, 3)
+            rot = r["obj_axes"].transpose(1, 2)  # (N, 3, 3): columns are the object's axes
             g, dist = self._distances(r["kp_pos"], pose, rot, scale)
         else:
             o = self._obs
             rot, g, dist = o["rot"].clone(), o["g"].clone(), o["kp_dist"].clone()
-            rot[ids] = quat_to_mat(pose[ids, 3:])
+            rot[ids] = r["obj_axes"][ids].transpose(1, 2)
             g_ids, dist[ids] = self._distances(r["kp_pos"][ids], pose[ids], rot[ids], scale[ids])
             g.view(self.num_envs, -1, g.shape[-1])[ids] = g_ids.view(len(ids), -1, g.shape[-1])
         self._obs = {"reads": r, "rot": rot, "scale": scale, "g": g, "kp_dist": dist}

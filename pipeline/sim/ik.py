@@ -117,19 +117,6 @@ class DiffIK:
         return q, err
 
 
-def quat_to_mat_batch(q: np.ndarray) -> np.ndarray:
-    """(N, 4) wxyz unit quaternions -> (N, 3, 3) rotation matrices."""
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        axis=1,
-    ).reshape(-1, 3, 3)  # fmt: skip
-
-
 def rotvec_to_mat_batch(v: np.ndarray) -> np.ndarray:
     """(N, 3) rotation vectors -> (N, 3, 3) rotation matrices (Rodrigues)."""
     angle = np.linalg.norm(v, axis=-1)
@@ -178,7 +165,7 @@ class ArmHandController:
     """
 
     action_dim = 22
-    sensor_keys = ("flange_pos", "flange_quat", "arm_q")  # the task's sensors it reads
+    sensor_keys = ("flange_pos", "flange_axes", "arm_q")  # the task's sensors it reads
 
     def __init__(
         self,
@@ -219,7 +206,7 @@ class ArmHandController:
         """(N, nu) actuator targets for one control step from (N, 22) actions in [-1, 1]."""
         a = np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0)
         cfg, idx = self.cfg, self.index
-        pos, mat = reads["flange_pos"], quat_to_mat_batch(reads["flange_quat"])
+        pos, mat = reads["flange_pos"], np.swapaxes(reads["flange_axes"], 1, 2)
         # The commanded pose integrates the deltas (a zero action holds the pose exactly), but
         # may only lead the measured pose by a bounded amount: no wind-up while blocked.
         tp = self.target_pos + cfg.pos_scale * a[:, :3]

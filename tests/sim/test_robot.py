@@ -114,10 +114,8 @@ def _step(model, data, ctrl, action, substeps=20):
     buf = {k: np.zeros((1, *shape)) for k, shape in ctrl.read_shapes().items()}
     ctrl.read_copy(model, data, buf, 0)
     idx = ctrl.index
-    quat = np.empty(4)
-    mujoco.mju_mat2Quat(quat, data.site_xmat[idx.flange_site])
     buf["flange_pos"] = data.site_xpos[idx.flange_site][None].copy()
-    buf["flange_quat"] = quat[None]
+    buf["flange_axes"] = data.site_xmat[idx.flange_site].reshape(3, 3).T[None].copy()
     buf["arm_q"] = data.qpos[idx.arm_qpos][None].copy()
     data.ctrl[:] = ctrl.compute(buf, action[None])[0]
     mujoco.mj_step(model, data, nstep=substeps)

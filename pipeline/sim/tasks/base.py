@@ -177,6 +177,7 @@ class Task(ABC):
             "kp_normal": [("FRAMEZAXIS", "SITE", s) for s in kp],
             "obj_pos": [("FRAMEPOS", *target)],
             "obj_quat": [("FRAMEQUAT", *target)],
+            "obj_axes": [(f"FRAME{a}AXIS", *target) for a in "XYZ"],  # rows: the frame's axes
             "obj_linvel": [("FRAMELINVEL", *target)],
             "obj_angvel": [("FRAMEANGVEL", *target)],
         }
@@ -194,11 +195,13 @@ class Task(ABC):
 
     def _resolve_sensors(self, model: mujoco.MjModel) -> None:
         """key -> (indices into sensordata, per-copy shape)."""
-        self.sensor_index: dict[str, tuple[np.ndarray, tuple[int, ...]]] = {}
+        self.sensor_index: dict[str, tuple[np.ndarray | slice, tuple[int, ...]]] = {}
         for key, items in self.sensor_groups().items():
             ids = [model.sensor(f"{key}/{j}").id for j in range(len(items))]
             (dim,) = {int(model.sensor_dim[k]) for k in ids}
             idx = np.concatenate([np.arange(dim) + model.sensor_adr[k] for k in ids])
+            if np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+                idx = slice(int(idx[0]), int(idx[0]) + len(idx))  # a view, no gather
             if len(ids) == 1:
                 shape: tuple[int, ...] = (dim,)
             elif dim == 1:

@@ -134,7 +134,7 @@ class HandArmTask(Task):
             "tip_linvel": [("FRAMELINVEL", *o) for o in tips],
             "tip_angvel": [("FRAMEANGVEL", *o) for o in tips],
             "flange_pos": [("FRAMEPOS", *flange)],
-            "flange_quat": [("FRAMEQUAT", *flange)],
+            "flange_axes": [(f"FRAME{a}AXIS", *flange) for a in "XYZ"],
         }
 
     def extra_read_shapes(self) -> dict[str, tuple[int, ...]]:
