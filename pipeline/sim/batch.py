@@ -36,7 +36,10 @@ class StepResult:
 
     privileged: torch.Tensor  # (N, P) teacher observation
     proprio: torch.Tensor  # (N, J) joint positions (7 arm + 16 hand on the robot tasks)
-    explore: dict[str, torch.Tensor]  # what exploration bonuses read, see `BatchedSim.explore`
+    # What exploration bonuses read (see `BatchedSim.explore`). It describes the state the
+    # action reached, before any auto-reset, like `reward`; the observation groups above are
+    # those of the next episode for copies that finished.
+    explore: Mapping[str, torch.Tensor]
     reward: torch.Tensor  # (N,) weighted task reward
     reward_terms: dict[str, torch.Tensor]  # (N,) each raw task-reward term
     success: torch.Tensor  # (N,) bool: the episode ended in success at this step
@@ -237,8 +240,10 @@ class BatchedSim:
         keypoints (N, L, 3), keypoint_normals (N, L, 3), keypoint_force (N, L) contact force with
         the target, keypoint_distance (N, L) to the nearest surface point, keypoint_nearest
         (N, L) its index, surface_points / surface_normals (N, M, 3), object_pose (N, 7),
-        goal_pose (N, 7), obstacles (N, B, 15) boxes as centre (3), half sizes (3) and
-        row-major rotation matrix (9). The last three are computed on first access.
+        object_rot (N, 3, 3) and object_scale (N,) (domain-randomised size; canonical points
+        times scale, rotated, plus position = world points), goal_pose (N, 7), obstacles
+        (N, B, 15) boxes as centre (3), half sizes (3) and row-major rotation matrix (9).
+        keypoint_nearest and the world surface are computed on first access.
         """
         o, r = self._obs, self._obs["reads"]
         n, L = r["kp_pos"].shape[:2]
@@ -260,18 +265,22 @@ class BatchedSim:
             "keypoint_force": r["kp_force"],
             "keypoint_distance": o["kp_dist"],
             "object_pose": pose,
+            "object_rot": rot,
+            "object_scale": scale[:, 0, 0],
             "goal_pose": r["goal_pose"],
             "obstacles": r["obstacles"],
         }
         lazy = {"keypoint_nearest": nearest, "surface_points": points, "surface_normals": normals}
         return LazyGroup(eager, lazy)
 
-    def _result(self, reward, terms, success, terminated, truncated, info) -> StepResult:
+    def _result(
+        self, reward, terms, success, terminated, truncated, info, explore=None
+    ) -> StepResult:
         r = self._obs["reads"]
         return StepResult(
             privileged=self.task.privileged(r, self.prev_action),
             proprio=self.task.proprio(r),
-            explore=self.explore,
+            explore=self.explore if explore is None else explore,
             reward=reward,
             reward_terms=terms,
             success=success,
@@ -326,6 +335,7 @@ class BatchedSim:
         truncated = ((self.steps >= self.cfg.episode_steps) | unstable) & ~terminated
         done = terminated | truncated
         info = {"unstable_resets": int(unstable.sum()), "episode_length": self.steps.clone()}
+        explore = self.explore  # snapshot before the resets below
         # Phase: auto-reset of finished copies (fresh observations for their next episode).
         if done.any():
             ids = np.flatnonzero(done.numpy() & ~self._unstable)
@@ -335,7 +345,7 @@ class BatchedSim:
             self.steps[done] = 0
             self.prev_action = torch.where(done[:, None], torch.zeros_like(a), a)
             self._observe(torch.from_numpy(np.flatnonzero(done.numpy())))
-        return self._result(reward, terms, success, terminated, truncated, info)
+        return self._result(reward, terms, success, terminated, truncated, info, explore)
 
     def raw_step(self, ctrl: np.ndarray | None = None) -> None:
         """Physics only, optionally with (N, nu) actuator targets: the benchmark's baseline."""

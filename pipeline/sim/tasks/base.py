@@ -74,6 +74,7 @@ class TaskConfig:
     # Contact thresholds shared with ContactExplorer's ContactQuery.
     contact_force: float = 0.01  # N
     contact_distance: float = 0.005  # m, keypoint to nearest surface point
+    kernel_scale: float = 0.03  # m, ContactExplorer's energy kernel delta at this task's scale
     # Object surface representation (paper: M points, K regions).
     surface_points: int = 1024
     surface_regions: int = 32

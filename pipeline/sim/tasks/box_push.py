@@ -40,6 +40,7 @@ class BoxPushConfig(TaskConfig):
     reach_init: float = 4.0
     goal_init: float = 3.5
     contact_distance: float = 0.12  # surface points on a 2 m box are ~0.15 m apart
+    kernel_scale: float = 0.6  # the hand tasks' 3 cm kernel scaled to the 2 m box
     start_noise: float = 0.1
 
 

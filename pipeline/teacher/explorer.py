@@ -1,0 +1,376 @@
+"""ContactExplorer: contact coverage-guided exploration (the paper, Sec. 3-4 and appendix A).
+
+Per step, for every copy (batched torch; shapes: N copies, F fingers, L keypoints, M surface
+points, K regions, S = 2^H state clusters, B obstacle boxes):
+1. the object-state cluster s from the learned hash of [current, goal] object point clouds;
+2. ContactQuery: per finger the nearest (keypoint, surface point) pair; contact when their
+   distance < delta_dist and the keypoint's contact force > delta_force; region k_f = xi(m_f);
+3. the coverage counter C (S, F, K) += 1 for every contact (never reset during training);
+4. S_contact = 1/F sum_f I_f g(C[s, f, k_f]) and R_contact = alpha [S_contact - S_max]_+;
+5. Phi_f = sum_m g(C[s, f, xi(m)]) w_dir w_occ exp(-|p_lf - p_m| / delta),
+   S_energy = 1/F sum_f Phi_f and R_energy = beta [S_energy - S_max]_+,
+with the episodic maxima restarting at each episode's start.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+
+from pipeline.teacher.state_hash import StateHash, StateHashConfig
+
+
+@dataclass(frozen=True)
+class ContactExplorerConfig:
+    """ContactExplorer settings; paper values by default, the authors' code's as options."""
+
+    alpha: float = 200.0  # contact coverage reward scale (paper)
+    beta: float = 1.28  # energy reaching reward scale (paper)
+    count_weight: Literal["sqrt", "sqrt2"] = "sqrt"  # g(c) = 1/sqrt(c+1); code: 1/sqrt(1+2c)
+    contact_distance: float | None = None  # delta_dist (m); None: the task's (paper 0.5 cm)
+    contact_force: float | None = None  # delta_force (N); None: the task's (paper 0.01 N)
+    kernel_scale: float | None = None  # delta (m) of the energy kernel; None: the task's
+    #   (0.03 m on the hand tasks, as in the authors' code; the paper gives none)
+    occlusion: Literal["region", "point", "off"] = "region"  # the ray-box occlusion mask,
+    #   tested once per region centre and applied to the region's points (default: 30x
+    #   cheaper, within the cost budget on 2 cores), per surface point (the paper's, exact),
+    #   or off
+    max_scope: Literal["episode", "cluster_finger"] = "episode"  # paper: one running max per
+    #   episode; authors' code: per (copy, state cluster, finger)
+    use_contact: bool = True  # False: the `energy_only` ablation
+    use_energy: bool = True  # False: the `contact_only` ablation
+    state_conditioned: bool = True  # False: the `single_state` ablation (one global counter)
+    state_points: int = 32  # FPS subset of the surface points fed to the hash, per cloud
+    hash: StateHashConfig = field(default_factory=StateHashConfig)
+
+
+@dataclass(frozen=True)
+class ExploreContext:
+    """What a bonus needs to know about the task, fixed for a run."""
+
+    num_envs: int
+    keypoint_finger: torch.Tensor  # (L,) finger of each keypoint
+    surface_points: torch.Tensor  # (M, 3) canonical, object frame
+    surface_normals: torch.Tensor  # (M, 3) canonical outward normals
+    surface_regions: torch.Tensor  # (M,) region xi(m)
+    num_regions: int
+    contact_distance: float
+    contact_force: float
+    privileged_dim: int
+    action_dim: int
+    kernel_scale: float = 0.03
+
+
+def count_weight(c: torch.Tensor, kind: str) -> torch.Tensor:
+    """g(c): 1/sqrt(c+1) (paper) or 1/sqrt(1+2c) (authors' code)."""
+    return torch.rsqrt(c + 1.0) if kind == "sqrt" else torch.rsqrt(1.0 + 2.0 * c)
+
+
+def farthest_point_indices(points: torch.Tensor, k: int) -> torch.Tensor:
+    """(k,) indices of a farthest-point subset of points (M, 3), starting from index 0."""
+    m = points.shape[0]
+    k = min(k, m)
+    chosen = torch.zeros(k, dtype=torch.long)
+    dist = torch.full((m,), float("inf"))
+    for i in range(1, k):
+        dist = torch.minimum(dist, ((points - points[chosen[i - 1]]) ** 2).sum(-1))
+        chosen[i] = torch.argmax(dist)
+    return chosen
+
+
+def segment_hits_boxes(
+    start: torch.Tensor, end: torch.Tensor, boxes: torch.Tensor, eps: float = 1e-4
+) -> torch.Tensor:
+    """(N, F, Q) bool: whether the segment start[n, f] -> end[n, q] crosses any box of copy n.
+
+    start: (N, F, 3), end: (N, Q, 3), boxes: (N, B, 15) centre, half sizes, row-major
+    rotation (box frame -> world), all in one frame. A hit must lie strictly inside (0, 1)
+    along the segment (slab test in each box's frame); `eps` keeps a segment that ends on a
+    box face (an object resting on a floor) clear.
+    """
+    c, h = boxes[..., :3], boxes[..., 3:6]
+    rot = boxes[..., 6:15].reshape(*boxes.shape[:-1], 3, 3)
+    # Both ends in every box frame, axis first so each slab is one contiguous block:
+    # o (3, N, B, F, 1) and e (3, N, B, 1, Q).
+    o = torch.matmul(start[:, None] - c[:, :, None], rot).permute(3, 0, 1, 2)[..., None]
+    e = torch.matmul(end[:, None] - c[:, :, None], rot).permute(3, 0, 1, 2)[..., None, :]
+    hh = h.permute(2, 0, 1)[..., None, None]  # (3, N, B, 1, 1)
+    # 1/0 = inf keeps the slab test right for a segment parallel to a slab (its t bounds
+    # become +-inf); torch.where here would cost more than the whole test on a CPU.
+    inv = (e - o).reciprocal_()  # (3, N, B, F, Q)
+    t1 = (-hh - o) * inv
+    t2 = (hh - o) * inv
+    lo, hi = torch.minimum(t1, t2), torch.maximum(t1, t2)
+    t_near = torch.maximum(torch.maximum(lo[0], lo[1]), lo[2])  # (N, B, F, Q)
+    t_far = torch.minimum(torch.minimum(hi[0], hi[1]), hi[2])
+    hit = (t_far >= t_near) & (t_far > eps) & (t_near < 1.0 - eps)
+    return hit.any(1)
+
+
+def progress(score: torch.Tensor, best: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Episodic progress shaping: ([score - best]_+, max(best, score))."""
+    return torch.clamp(score - best, min=0.0), torch.maximum(best, score)
+
+
+class ContactExplorer(torch.nn.Module):
+    """The ContactExplorer bonus; its counters, hash and running maxima are its state."""
+
+    name = "contact_explorer"
+
+    def __init__(self, ctx: ExploreContext, cfg: ContactExplorerConfig | None = None, seed=0):
+        super().__init__()
+        self.cfg = cfg = cfg or ContactExplorerConfig()
+        self.ctx = ctx
+        self.num_fingers = int(ctx.keypoint_finger.max()) + 1
+        self.num_clusters = 2**cfg.hash.bits if cfg.state_conditioned else 1
+        self.delta_dist = cfg.contact_distance or ctx.contact_distance
+        self.delta_force = cfg.contact_force or ctx.contact_force
+        n, f, k = ctx.num_envs, self.num_fingers, ctx.num_regions
+        self.register_buffer("counts", torch.zeros(self.num_clusters, f, k, dtype=torch.float64))
+        self.register_buffer("finger_of", ctx.keypoint_finger.clone())
+        self.register_buffer("regions", ctx.surface_regions.clone())
+        idx = farthest_point_indices(ctx.surface_points, cfg.state_points)
+        self.register_buffer("state_local", ctx.surface_points[idx].clone())  # (P, 3)
+        # Episodic maxima: (N,) per copy, or (N, S, F) per copy, cluster and finger.
+        shape = (n,) if cfg.max_scope == "episode" else (n, self.num_clusters, f)
+        self.register_buffer("best_contact", torch.zeros(shape))
+        self.register_buffer("best_energy", torch.zeros(shape))
+        self.register_buffer("cluster_seen", torch.zeros(self.num_clusters, dtype=torch.bool))
+        sizes = torch.bincount(ctx.surface_regions, minlength=k).clamp(min=1).float()
+        self.register_buffer("_region_size", sizes[:, None], persistent=False)  # (K, 1)
+        onehot = torch.nn.functional.one_hot(ctx.surface_regions, k).float()  # (M, K)
+        self.register_buffer("_region_onehot", onehot, persistent=False)
+        # Canonical surface (object frame) and the per-point constants of `energy`.
+        pts, nrm = ctx.surface_points.float(), ctx.surface_normals.float()
+        self.register_buffer("points0", pts.clone(), persistent=False)
+        self.register_buffer("normals0", nrm.clone(), persistent=False)
+        # Right-hand sides of the pairwise products in `energy` (q: a keypoint / scale):
+        # |q - p|^2 = [q, |q|^2, 1] . [-2p, 1, |p|^2] and (q - p).n = [q, 1] . [n, -p.n].
+        ones = torch.ones(1, len(pts))
+        self.register_buffer(
+            "_rhs_d2", torch.cat([-2 * pts.T, ones, (pts * pts).sum(-1)[None]]), persistent=False
+        )
+        self.register_buffer(
+            "_rhs_n", torch.cat([nrm.T, -(pts * nrm).sum(-1)[None]]), persistent=False
+        )
+        self.register_buffer("_rhs_kn", -nrm.T.contiguous(), persistent=False)
+        self.register_buffer("_centers0", (onehot.T @ pts) / self._region_size, persistent=False)
+        self.hash = (
+            StateHash(2 * 3 * len(idx), cfg.hash, seed=seed) if cfg.state_conditioned else None
+        )
+        self._stats: dict[str, list[torch.Tensor]] = {}
+
+    # ----- pieces, each testable on hand-made inputs ------------------------------------------
+    def object_state(self, object_pose: torch.Tensor, goal_pose: torch.Tensor) -> torch.Tensor:
+        """(N, 2*P*3) [current, goal] object point clouds: canonical points moved by each pose."""
+        from pipeline.sim.tasks.base import quat_to_mat
+
+        pts = []
+        for pose in (object_pose, goal_pose):
+            rot = quat_to_mat(pose[:, 3:])
+            pts.append(torch.einsum("nij,pj->npi", rot, self.state_local) + pose[:, None, :3])
+        return torch.cat(pts, dim=1).reshape(object_pose.shape[0], -1)
+
+    def clusters(self, object_pose: torch.Tensor, goal_pose: torch.Tensor) -> torch.Tensor:
+        """(N,) state cluster of each copy (all 0 for the single-state ablation)."""
+        if self.hash is None:
+            return torch.zeros(object_pose.shape[0], dtype=torch.long)
+        return self.hash.hash(self.object_state(object_pose, goal_pose))
+
+    def contact_query(
+        self, dist: torch.Tensor, force: torch.Tensor, kp_obj: torch.Tensor, scale: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per finger: (contact (N, F) bool, region k_f (N, F), keypoint l_f (N, F)).
+
+        dist, force: (N, L) keypoint to nearest surface point distance and the keypoint's
+        contact force with the target; kp_obj (N, L, 3) keypoints in the object frame; scale
+        (N,) object size factor. The nearest surface point m_f is only looked up for fingers
+        in contact (k_f is 0 elsewhere and unused).
+        """
+        n, f = dist.shape[0], self.num_fingers
+        masked = dist.unsqueeze(1).expand(n, f, -1).clone()
+        masked[:, self.finger_of[None, :] != torch.arange(f)[:, None]] = float("inf")
+        # (N, F, L) with other fingers' keypoints masked out -> nearest keypoint per finger.
+        d_f, l_f = masked.min(dim=2)
+        contact = (d_f < self.delta_dist) & (force.gather(1, l_f) > self.delta_force)
+        k_f = torch.zeros_like(l_f)
+        if contact.any():
+            ni, fi = torch.nonzero(contact, as_tuple=True)
+            kp = kp_obj[ni, l_f[ni, fi]]  # (C, 3)
+            pts = self.points0[None] * scale[ni, None, None]
+            k_f[ni, fi] = self.regions[((pts - kp[:, None]) ** 2).sum(-1).argmin(dim=1)]
+        return contact, k_f, l_f
+
+    def g(self, c: torch.Tensor) -> torch.Tensor:
+        return count_weight(c, self.cfg.count_weight)
+
+    def energy(
+        self,
+        s: torch.Tensor,
+        kp: torch.Tensor,
+        kp_normal: torch.Tensor,
+        scale: torch.Tensor,
+        obstacles: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """(N, F) contact energy Phi_f of the chosen keypoint of each finger.
+
+        Everything in the object frame, where the surface is the canonical one times `scale`:
+        s (N,) clusters; kp, kp_normal (N, F, 3) the keypoint l_f and its outward normal;
+        scale (N,); obstacles (N, B, 15) boxes or None.
+        """
+        n, f = kp.shape[:2]
+        sc = scale[:, None, None]
+        # In the frame scaled by 1/scale the surface is the canonical one: q = kp / scale,
+        # |kp - s p| = s |q - p| and the direction terms do not change.
+        q = (kp / sc).reshape(n * f, 3)
+        ones = torch.ones(n * f, 1)
+        d2 = torch.cat([q, (q * q).sum(-1, keepdim=True), ones], 1) @ self._rhs_d2
+        dist = d2.clamp_(min=1e-18).sqrt_()  # (N*F, M) |q - p|
+        w_obj = (torch.cat([q, ones], 1) @ self._rhs_n).div_(dist).clamp_(0.0, 1.0)
+        w_kp = (kp_normal.reshape(n * f, 3) @ self._rhs_kn).clamp_(0.0, 1.0)  # palm-facing
+        rate = (scale / -self.kernel_scale).repeat_interleave(f)[:, None]  # exp(-s|q-p|/delta)
+        e = w_obj.mul_(w_kp).mul_(dist.mul_(rate).exp_()).reshape(n, f, -1)  # (N, F, M)
+        occlusion = self.cfg.occlusion if obstacles is not None and obstacles.shape[1] else "off"
+        if occlusion == "point":
+            pts = self.points0[None] * sc
+            e = e * ~self.occluded(kp, pts, obstacles, e)
+        # g(C[s, f, xi(m)]) is constant over a region: sum the energy per region first.
+        per_region = (e.reshape(n * f, -1) @ self._region_onehot).reshape(n, f, -1)  # (N,F,K)
+        if occlusion == "region":
+            per_region = per_region * ~segment_hits_boxes(kp, self._centers0 * sc, obstacles)
+        return (self.g(self.counts[s]).float() * per_region).sum(-1)
+
+    @property
+    def kernel_scale(self) -> float:
+        return self.cfg.kernel_scale or self.ctx.kernel_scale
+
+    def occluded(self, kp, points, obstacles, w) -> torch.Tensor:
+        """(N, F, M) bool: the segment keypoint -> surface point is blocked by an obstacle box.
+
+        Tested per copy for the points that still carry energy (w > 0) only.
+        """
+        n, f, m = w.shape
+        out = torch.zeros(n, f, m, dtype=torch.bool)
+        for i in range(n):
+            live = (w[i] > 0).any(0)
+            if live.any():
+                hit = segment_hits_boxes(
+                    kp[i : i + 1], points[i : i + 1, live], obstacles[i : i + 1]
+                )
+                out[i][:, live] = hit[0]
+        return out
+
+    @staticmethod
+    def to_object_frame(explore: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Keypoints, their normals and the obstacle boxes in each copy's object frame."""
+        rot, pos = explore["object_rot"], explore["object_pose"][:, :3]
+        rt = rot.transpose(1, 2)
+        kp = torch.bmm(explore["keypoints"] - pos[:, None], rot)  # R^T (p - t), row form
+        kpn = torch.bmm(explore["keypoint_normals"], rot)
+        out = {"keypoints": kp, "keypoint_normals": kpn}
+        boxes = explore.get("obstacles")
+        if boxes is not None and boxes.shape[1]:
+            n, b = boxes.shape[:2]
+            c = torch.bmm(boxes[..., :3] - pos[:, None], rot)
+            r_b = torch.matmul(rt[:, None], boxes[..., 6:15].reshape(n, b, 3, 3))
+            out["obstacles"] = torch.cat([c, boxes[..., 3:6], r_b.reshape(n, b, 9)], dim=-1)
+        return out
+
+    # ----- the bonus interface ----------------------------------------------------------------
+    def compute(
+        self,
+        explore: Mapping[str, torch.Tensor],
+        done: torch.Tensor,
+        obs: torch.Tensor | None = None,
+        action: torch.Tensor | None = None,
+        update_counts: bool = True,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """(N,) bonus for the transition that reached `explore`, and its logged terms.
+
+        `done` (N,) marks copies whose episode ended at this step: their episodic maxima
+        restart afterwards, so the next episode's first step is measured from zero.
+        """
+        cfg = self.cfg
+        if self.hash is None:
+            s = torch.zeros(explore["object_pose"].shape[0], dtype=torch.long)
+        else:
+            state = self.object_state(explore["object_pose"], explore["goal_pose"])
+            s = self.hash.hash(state)
+            if update_counts:
+                self.hash.observe(state)
+        local = self.to_object_frame(explore)
+        scale = explore["object_scale"]
+        contact, k_f, l_f = self.contact_query(
+            explore["keypoint_distance"], explore["keypoint_force"], local["keypoints"], scale
+        )
+        n, f = contact.shape
+        if update_counts:
+            # C[s, f, k_f] += 1 for every finger in contact (duplicates accumulate).
+            sf = s[:, None].expand(n, f)[contact]
+            ff = torch.arange(f)[None].expand(n, f)[contact]
+            self.counts.index_put_(
+                (sf, ff, k_f[contact]),
+                torch.ones_like(sf, dtype=self.counts.dtype),
+                accumulate=True,
+            )
+            self.cluster_seen[s] = True
+        terms: dict[str, torch.Tensor] = {"contact_rate": contact.float().mean(1)}
+        reward = torch.zeros(n)
+        rows = torch.arange(n)
+        per_finger = cfg.max_scope == "cluster_finger"
+        if cfg.use_contact:
+            c_now = self.counts[s[:, None], torch.arange(f)[None], k_f]  # (N, F)
+            score_f = contact.float() * self.g(c_now).float() / f  # summed: S_contact
+            if per_finger:
+                r_c, self.best_contact[rows, s] = progress(score_f, self.best_contact[rows, s])
+                r_c = r_c.sum(1)
+            else:
+                r_c, self.best_contact = progress(score_f.sum(1), self.best_contact)
+            terms["contact_score"] = score_f.sum(1)
+            terms["contact_reward"] = cfg.alpha * r_c
+            reward = reward + cfg.alpha * r_c
+        if cfg.use_energy:
+            kp = local["keypoints"].gather(1, l_f[..., None].expand(n, f, 3))
+            kpn = local["keypoint_normals"].gather(1, l_f[..., None].expand(n, f, 3))
+            phi = self.energy(s, kp, kpn, scale, local.get("obstacles"))
+            if per_finger:
+                r_e, self.best_energy[rows, s] = progress(phi / f, self.best_energy[rows, s])
+                r_e = r_e.sum(1)
+            else:
+                r_e, self.best_energy = progress(phi.mean(1), self.best_energy)
+            terms["energy_score"] = phi.mean(1)
+            terms["energy_reward"] = cfg.beta * r_e
+            reward = reward + cfg.beta * r_e
+        self.reset_episodes(done)
+        self._stats.setdefault("finger_contact", []).append(contact.float().mean(0))
+        return reward, terms
+
+    def reset_episodes(self, done: torch.Tensor) -> None:
+        """Restart the episodic maxima of the copies in `done` (N,) bool."""
+        self.best_contact[done] = 0.0
+        self.best_energy[done] = 0.0
+
+    def update(self) -> dict[str, float]:
+        """Train the state hash on the states seen since the last update; diagnostics."""
+        out = {}
+        if self.hash is not None:
+            out = {f"hash_{k}": v for k, v in self.hash.update().items()}
+        out.update(self.diagnostics())
+        self._stats.clear()
+        return out
+
+    def diagnostics(self) -> dict[str, float]:
+        """Coverage, clusters in use and per-finger contact rates."""
+        out = {
+            "coverage": float((self.counts > 0).double().mean()),
+            "clusters_in_use": float(self.cluster_seen.sum()),
+            "clusters_with_contacts": float((self.counts.sum((1, 2)) > 0).sum()),
+        }
+        if self._stats.get("finger_contact"):
+            rate = torch.stack(self._stats["finger_contact"]).mean(0)
+            for fi, r in enumerate(rate.tolist()):
+                out[f"contact_rate_finger{fi}"] = r
+        return out

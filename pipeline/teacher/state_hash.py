@@ -1,0 +1,146 @@
+"""Learned hashing of states into discrete clusters (paper Sec. 3.3, after #Exploration).
+
+An autoencoder maps a state to a code z in (0, 1)^D, trained with reconstruction plus the
+binarisation regulariser of Eq. 1:
+    L = ||s_hat - s||^2 + lambda / D * sum_i min((1 - z_i)^2, z_i^2).
+The code is thresholded at 0.5 and projected by a fixed random matrix (SimHash) to H bits,
+giving a cluster index s in [0, 2^H). Inputs are normalised with running statistics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class StateHashConfig:
+    """Autoencoder and SimHash settings."""
+
+    bits: int = 5  # H: at most 2^H clusters (paper default 5)
+    binarize_weight: float = 1.0  # lambda of Eq. 1 (paper default 1.0)
+    code_dim: int = 64  # D; the authors' code uses 256 (slower on a CPU, same idea)
+    hidden: int = 128  # width of the two hidden layers each side (authors: 512)
+    lr: float = 1e-3
+    epochs: int = 4  # passes over the buffer at each update
+    batch_size: int = 256
+    buffer_size: int = 8192  # most recent states kept for training
+    code_noise: float = 0.0  # U(-a, a) added to the code before binarising in training
+    #                          (the authors' implementation uses 0.3; the paper gives none)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.bits <= 24:
+            raise ValueError(f"bits must be in [1, 24], got {self.bits}")
+
+
+class RunningNorm(nn.Module):
+    """Running mean and variance (Chan's parallel update); normalises to zero mean, unit std."""
+
+    def __init__(self, dim: int, clip: float = 10.0, eps: float = 1e-4):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(dim, dtype=torch.float64))
+        self.register_buffer("count", torch.tensor(eps, dtype=torch.float64))
+        self.clip = clip
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        """Fold a batch (B, dim) into the statistics."""
+        x = x.detach().double().reshape(-1, self.mean.shape[0])
+        b = x.shape[0]
+        if b == 0:
+            return
+        m, v = x.mean(0), x.var(0, unbiased=False)
+        total = self.count + b
+        delta = m - self.mean
+        self.mean += delta * b / total
+        self.var = (self.var * self.count + v * b + delta**2 * self.count * b / total) / total
+        self.count = total
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = (x - self.mean.to(x.dtype)) / torch.sqrt(self.var.to(x.dtype) + 1e-8)
+        return y.clamp(-self.clip, self.clip)
+
+
+class StateHash(nn.Module):
+    """Autoencoder + SimHash: states (B, in_dim) -> cluster ids (B,) in [0, 2^bits)."""
+
+    def __init__(self, in_dim: int, cfg: StateHashConfig | None = None, seed: int = 0):
+        super().__init__()
+        self.cfg = cfg = cfg or StateHashConfig()
+        h, d = cfg.hidden, cfg.code_dim
+        self.norm = RunningNorm(in_dim)
+        self.encoder = nn.Sequential(
+            nn.Linear(in_dim, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(), nn.Linear(h, d)
+        )
+        self.decoder = nn.Sequential(
+            nn.Linear(d, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(), nn.Linear(h, in_dim)
+        )
+        gen = torch.Generator().manual_seed(seed)
+        # SimHash: a fixed Gaussian projection of the +-1 code; never trained.
+        self.register_buffer("projection", torch.randn(cfg.bits, d, generator=gen))
+        self.register_buffer("powers", 2 ** torch.arange(cfg.bits))
+        self.register_buffer("buffer", torch.zeros(cfg.buffer_size, in_dim))
+        self.register_buffer("buffer_len", torch.zeros((), dtype=torch.long))
+        self.register_buffer("buffer_pos", torch.zeros((), dtype=torch.long))
+        self.optimizer = torch.optim.Adam(
+            [*self.encoder.parameters(), *self.decoder.parameters()], lr=cfg.lr
+        )
+
+    def code(self, states: torch.Tensor) -> torch.Tensor:
+        """(B, D) code in (0, 1)."""
+        return torch.sigmoid(self.encoder(self.norm(states)))
+
+    @torch.no_grad()
+    def hash(self, states: torch.Tensor) -> torch.Tensor:
+        """(B,) cluster ids of states (B, in_dim)."""
+        binary = (self.code(states) > 0.5).float() * 2.0 - 1.0
+        bits = (binary @ self.projection.T) > 0
+        return (bits.long() * self.powers).sum(-1)
+
+    @torch.no_grad()
+    def observe(self, states: torch.Tensor) -> None:
+        """Remember states (B, in_dim) for the next `update` (ring buffer)."""
+        states = states.detach().float()
+        self.norm.update(states)
+        n, size = states.shape[0], self.buffer.shape[0]
+        idx = (self.buffer_pos + torch.arange(n)) % size
+        self.buffer[idx] = states[-size:] if n > size else states
+        self.buffer_pos.copy_((self.buffer_pos + n) % size)
+        self.buffer_len.copy_(torch.clamp(self.buffer_len + n, max=size))
+
+    def loss(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Eq. 1: (total, reconstruction, binarisation) on a batch of raw states."""
+        x = self.norm(states)
+        z = torch.sigmoid(self.encoder(x))
+        if self.cfg.code_noise > 0 and self.training:
+            z_dec = z + (torch.rand_like(z) * 2 - 1) * self.cfg.code_noise
+        else:
+            z_dec = z
+        recon = ((self.decoder(z_dec) - x) ** 2).sum(-1).mean()
+        binar = torch.minimum((1 - z) ** 2, z**2).sum(-1).mean() / z.shape[-1]
+        return recon + self.cfg.binarize_weight * binar, recon, binar
+
+    def update(self, generator: torch.Generator | None = None) -> dict[str, float]:
+        """Train the autoencoder on the buffered states; returns the mean losses."""
+        n = int(self.buffer_len)
+        if n < 2:
+            return {}
+        data = self.buffer[:n]
+        totals = {"loss": 0.0, "recon": 0.0, "binarize": 0.0}
+        steps = 0
+        for _ in range(self.cfg.epochs):
+            perm = torch.randperm(n, generator=generator)
+            for start in range(0, n, self.cfg.batch_size):
+                batch = data[perm[start : start + self.cfg.batch_size]]
+                loss, recon, binar = self.loss(batch)
+                self.optimizer.zero_grad()
+                loss.backward()
+                self.optimizer.step()
+                totals["loss"] += float(loss.detach())
+                totals["recon"] += float(recon)
+                totals["binarize"] += float(binar)
+                steps += 1
+        return {k: v / steps for k, v in totals.items()}
