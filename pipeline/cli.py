@@ -7,6 +7,7 @@ from typing import Annotated
 import tyro
 
 from pipeline.sim.demo import SimDemoConfig
+from pipeline.teacher.train import TeacherConfig
 
 
 def tasks() -> None:
@@ -26,10 +27,17 @@ def sim_demo(cfg: Annotated[SimDemoConfig, tyro.conf.arg(name="")]) -> None:
     run_sim_demo(cfg)
 
 
+def teacher(cfg: Annotated[TeacherConfig, tyro.conf.arg(name="")]) -> None:
+    """Train a privileged-state PPO teacher with the ContactExplorer bonus (or a baseline)."""
+    from pipeline.teacher.train import run_teacher
+
+    run_teacher(cfg)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the console script."""
     tyro.extras.subcommand_cli_from_dict(
-        {"tasks": tasks, "sim-demo": sim_demo},
+        {"tasks": tasks, "sim-demo": sim_demo, "teacher": teacher},
         description="Sim-to-real pipeline for a LEAP hand on an xArm (ContactExplorer).",
         args=argv,
     )

@@ -125,7 +125,7 @@ class _PredictionBonus(nn.Module):
                 self.optimizer.zero_grad()
                 loss.backward()
                 self.optimizer.step()
-                total += float(loss)
+                total += float(loss.detach())
                 steps += 1
         return {f"{self.name}_loss": total / max(steps, 1)}
 

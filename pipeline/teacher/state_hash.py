@@ -24,9 +24,10 @@ class StateHashConfig:
     code_dim: int = 64  # D; the authors' code uses 256 (slower on a CPU, same idea)
     hidden: int = 128  # width of the two hidden layers each side (authors: 512)
     lr: float = 1e-3
-    epochs: int = 4  # passes over the buffer at each update
+    epochs: int = 2  # passes over the buffer at each update
     batch_size: int = 256
-    buffer_size: int = 8192  # most recent states kept for training
+    buffer_size: int = 1024  # most recent states kept for training (the authors' code trains
+    #                          on each new num_envs x 16 batch: 1024 states at N = 64)
     code_noise: float = 0.0  # U(-a, a) added to the code before binarising in training
     #                          (the authors' implementation uses 0.3; the paper gives none)
 
@@ -140,7 +141,7 @@ class StateHash(nn.Module):
                 loss.backward()
                 self.optimizer.step()
                 totals["loss"] += float(loss.detach())
-                totals["recon"] += float(recon)
-                totals["binarize"] += float(binar)
+                totals["recon"] += float(recon.detach())
+                totals["binarize"] += float(binar.detach())
                 steps += 1
         return {k: v / steps for k, v in totals.items()}

@@ -1,0 +1,231 @@
+"""PPO for continuous actions over N batched copies (privileged-state teachers).
+
+A Gaussian MLP actor and a separate MLP critic, observation normalisation with running
+statistics, value normalisation, GAE, the clipped surrogate, clipped value loss, an entropy
+bonus and a KL-adaptive learning rate; rollouts of `rollout_steps` steps over all copies.
+Everything is batched torch: the same code runs on CPU or GPU tensors.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from pipeline.teacher.state_hash import RunningNorm
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO settings (defaults follow the usual Isaac Gym dexterous-hand teachers)."""
+
+    hidden: tuple[int, ...] = (512, 256, 128)
+    rollout_steps: int = 16
+    epochs: int = 5
+    minibatches: int = 4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    value_clip: float = 0.2
+    value_coef: float = 1.0
+    entropy_coef: float = 0.0
+    lr: float = 5e-4
+    lr_min: float = 1e-6
+    lr_max: float = 1e-2
+    kl_target: float = 0.016  # lr / 1.5 above 2x this KL, x 1.5 below half of it
+    max_grad_norm: float = 1.0
+    init_log_std: float = 0.0
+    bootstrap_truncated: bool = True  # time-limit ends pay gamma * V(s) instead of zero
+
+
+def _mlp(sizes: list[int], out: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for a, b in zip([*sizes[:-1]], sizes[1:], strict=True):
+        layers += [nn.Linear(a, b), nn.ELU()]
+    layers.append(nn.Linear(sizes[-1], out))
+    return nn.Sequential(*layers)
+
+
+class ActorCritic(nn.Module):
+    """Gaussian policy with a state-independent log std, a separate value network, and the
+    observation and value normalisers (so one state dict holds everything a policy needs)."""
+
+    def __init__(self, obs_dim: int, action_dim: int, cfg: PPOConfig):
+        super().__init__()
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.actor = _mlp([obs_dim, *cfg.hidden], action_dim)
+        self.critic = _mlp([obs_dim, *cfg.hidden], 1)
+        self.log_std = nn.Parameter(torch.full((action_dim,), cfg.init_log_std))
+        self.obs_norm = RunningNorm(obs_dim, clip=5.0)
+        self.value_norm = RunningNorm(1, clip=1e6)
+        with torch.no_grad():  # small last layer: near-zero initial actions
+            self.actor[-1].weight.mul_(0.01)
+            self.actor[-1].bias.zero_()
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean action, normalised value) of raw observations."""
+        x = self.obs_norm(obs)
+        return self.actor(x), self.critic(x).squeeze(-1)
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        """Actions in [-1, 1] for raw observations (N, obs_dim)."""
+        if obs.shape[-1] != self.obs_dim:
+            raise ValueError(
+                f"observation has {obs.shape[-1]} features, policy expects {self.obs_dim}"
+            )
+        mu = self.actor(self.obs_norm(obs))
+        if not deterministic:
+            mu = mu + torch.randn_like(mu) * self.log_std.exp()
+        return mu.clamp(-1.0, 1.0)
+
+    def log_prob(self, mu: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        std = self.log_std.exp()
+        z = (action - mu) / std
+        return (-0.5 * z * z - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+    def entropy(self) -> torch.Tensor:
+        return (self.log_std + 0.5 * math.log(2 * math.pi * math.e)).sum()
+
+    def denorm_value(self, v: torch.Tensor) -> torch.Tensor:
+        return v * torch.sqrt(self.value_norm.var.float() + 1e-8) + self.value_norm.mean.float()
+
+    def norm_value(self, v: torch.Tensor) -> torch.Tensor:
+        return (v - self.value_norm.mean.float()) / torch.sqrt(self.value_norm.var.float() + 1e-8)
+
+
+class RolloutBuffer:
+    """T x N transitions of one rollout."""
+
+    def __init__(self, t: int, n: int, obs_dim: int, action_dim: int):
+        self.obs = torch.zeros(t, n, obs_dim)
+        self.actions = torch.zeros(t, n, action_dim)
+        self.logp = torch.zeros(t, n)
+        self.mu = torch.zeros(t, n, action_dim)  # the policy mean the action was drawn around
+        self.values = torch.zeros(t, n)  # denormalised
+        self.rewards = torch.zeros(t, n)
+        self.dones = torch.zeros(t, n)
+        self.t = 0
+
+    def add(self, obs, action, logp, value, reward, done, mu) -> None:
+        i = self.t
+        self.obs[i], self.actions[i], self.logp[i], self.mu[i] = obs, action, logp, mu
+        self.values[i], self.rewards[i], self.dones[i] = value, reward, done.float()
+        self.t += 1
+
+    def full(self) -> bool:
+        return self.t == self.obs.shape[0]
+
+
+def gae(rewards, values, dones, last_value, gamma: float, lam: float):
+    """(advantages, returns), both (T, N); `dones[t]` ends the episode after step t."""
+    t_len = rewards.shape[0]
+    adv = torch.zeros_like(rewards)
+    last = torch.zeros_like(last_value)
+    for t in reversed(range(t_len)):
+        next_v = last_value if t == t_len - 1 else values[t + 1]
+        keep = 1.0 - dones[t]
+        delta = rewards[t] + gamma * next_v * keep - values[t]
+        last = delta + gamma * lam * keep * last
+        adv[t] = last
+    return adv, adv + values
+
+
+class PPO:
+    """The learner: owns the actor-critic, its optimiser and the adaptive learning rate."""
+
+    def __init__(self, obs_dim: int, action_dim: int, num_envs: int, cfg: PPOConfig | None = None):
+        self.cfg = cfg = cfg or PPOConfig()
+        self.model = ActorCritic(obs_dim, action_dim, cfg)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.lr = cfg.lr
+        self.buffer = RolloutBuffer(cfg.rollout_steps, num_envs, obs_dim, action_dim)
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Sampled (unclipped) action, its log prob, the denormalised value and the mean."""
+        mu, v = self.model(obs)
+        action = mu + torch.randn_like(mu) * self.model.log_std.exp()
+        return action, self.model.log_prob(mu, action), self.model.denorm_value(v), mu
+
+    @torch.no_grad()
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.model.denorm_value(self.model(obs)[1])
+
+    def update(self, last_obs: torch.Tensor) -> dict[str, float]:
+        """One PPO update on the full buffer; clears it. Returns the losses and statistics."""
+        cfg, m, buf = self.cfg, self.model, self.buffer
+        adv, ret = gae(
+            buf.rewards, buf.values, buf.dones, self.value(last_obs), cfg.gamma, cfg.gae_lambda
+        )
+        # Value targets and old values under the statistics updated with this rollout.
+        m.value_norm.update(ret.reshape(-1, 1))
+        ret_n = m.norm_value(ret).reshape(-1)
+        old_v = m.norm_value(buf.values).reshape(-1)
+        obs = buf.obs.reshape(-1, m.obs_dim)
+        actions = buf.actions.reshape(-1, m.action_dim)
+        old_logp = buf.logp.reshape(-1)
+        old_mu = buf.mu.reshape(-1, m.action_dim)
+        old_log_std = m.log_std.detach().clone()
+        adv = adv.reshape(-1)
+        total = obs.shape[0]
+        mb = max(1, total // cfg.minibatches)
+        stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "kl": 0.0, "clip_frac": 0.0}
+        steps = 0
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(total)
+            for start in range(0, total, mb):
+                idx = perm[start : start + mb]
+                a = adv[idx]
+                a = (a - a.mean()) / (a.std() + 1e-8)
+                mu, v = m(obs[idx])
+                logp = m.log_prob(mu, actions[idx])
+                ratio = torch.exp(logp - old_logp[idx])
+                pg = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a).mean()
+                v_old = old_v[idx]
+                v_clipped = v_old + (v - v_old).clamp(-cfg.value_clip, cfg.value_clip)
+                vl = torch.max((v - ret_n[idx]) ** 2, (v_clipped - ret_n[idx]) ** 2).mean()
+                ent = m.entropy()
+                loss = pg + cfg.value_coef * vl - cfg.entropy_coef * ent
+                self.optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(m.parameters(), cfg.max_grad_norm)
+                self.optimizer.step()
+                with torch.no_grad():
+                    # Exact KL(old || new) of the two diagonal Gaussians: far less noisy
+                    # than a sample estimate, so the learning rate does not oscillate.
+                    var_new = torch.exp(2 * m.log_std)
+                    kl = (
+                        (
+                            m.log_std
+                            - old_log_std
+                            + (torch.exp(2 * old_log_std) + (old_mu[idx] - mu) ** 2) / (2 * var_new)
+                            - 0.5
+                        )
+                        .sum(-1)
+                        .mean()
+                    )
+                    # KL-adaptive learning rate, applied per minibatch.
+                    if kl > 2.0 * cfg.kl_target:
+                        self.lr = max(self.lr / 1.5, cfg.lr_min)
+                    elif kl < 0.5 * cfg.kl_target:
+                        self.lr = min(self.lr * 1.5, cfg.lr_max)
+                    for g in self.optimizer.param_groups:
+                        g["lr"] = self.lr
+                stats["policy_loss"] += float(pg.detach())
+                stats["value_loss"] += float(vl.detach())
+                stats["entropy"] += float(ent.detach())
+                stats["kl"] += float(kl)
+                stats["clip_frac"] += float(((ratio - 1).abs() > cfg.clip).float().mean())
+                steps += 1
+        # Observation statistics move after the epochs, so every ratio starts at exactly 1.
+        m.obs_norm.update(obs)
+        buf.t = 0
+        out = {k: v / steps for k, v in stats.items()}
+        out["lr"] = self.lr
+        out["action_std"] = float(m.log_std.detach().exp().mean())
+        out["value_mean"] = float(buf.values.mean())
+        out["return_mean"] = float(ret.mean())
+        return out

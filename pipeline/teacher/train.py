@@ -1,0 +1,427 @@
+"""`pipeline teacher`: PPO teachers with an exploration bonus, evaluated, logged, resumable.
+
+Writes under <out>/<task>/<method>/seed<k>/:
+    config.json          the run's settings
+    metrics.jsonl        one record per PPO iteration (evaluations included)
+    tb/                  the same scalars as TensorBoard events
+    learning_curve.png   evaluation and training success, return and bonus terms
+    last.safetensors     policy, normalisers, optimiser, bonus state (atomic, resumable)
+    best.safetensors     the policy of the best evaluation
+    summary.json         best success rate, success at 40% of training, steps to 70%
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from pipeline.sim.tasks import DEFAULT_TASK, get_task_class
+from pipeline.teacher.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    load_optimizer,
+    load_state,
+    module_optimizers,
+    optimizer_tensors,
+    save_checkpoint,
+    state_tensors,
+)
+from pipeline.teacher.ppo import PPO, PPOConfig
+
+
+@dataclass(frozen=True)
+class TeacherConfig:
+    """Train a privileged-state PPO teacher with an exploration bonus.
+
+    Methods: contact_explorer (the paper's), tr (task reward only), lhcc (learned hash
+    code counts), hac (haptic curiosity), rnd_dist (RND over hand-object distances), and
+    the ablations energy_only, contact_only, single_state (one global counter).
+    """
+
+    task: str = DEFAULT_TASK  # a registered task (`pipeline tasks`)
+    method: str = "contact_explorer"  # exploration bonus; see `pipeline teacher --help`
+    seed: int = 0
+    total_steps: int = 2_000_000  # environment steps summed over all copies
+    num_envs: int = 64  # simulated copies stepped together
+    threads: int = 2  # physics worker threads
+    out: Path = Path("data/teachers")
+    resume: bool = False  # continue the run in the output folder from its last checkpoint
+    eval_every: int = 0  # environment steps between deterministic evaluations; 0: 1/20 of total
+    eval_envs: int = 32  # copies (= episodes) per evaluation
+    checkpoint_seconds: float = 60.0  # also at every evaluation and at the end
+    bonus_weight: float = 1.0  # reward = task reward + weight * bonus
+    progress: bool = True  # progress bar
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    def run_dir(self) -> Path:
+        return Path(self.out) / self.task / self.method / f"seed{self.seed}"
+
+
+def _jsonable(x: Any) -> Any:
+    if dataclasses.is_dataclass(x):
+        return {k: _jsonable(v) for k, v in dataclasses.asdict(x).items()}
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def paper_figures(evals: list[tuple[int, float]], total_steps: int) -> dict[str, float | None]:
+    """The paper's three numbers from (step, success rate) evaluations."""
+    if not evals:
+        return {"best_success": None, "success_at_40pct": None, "steps_to_70pct": None}
+    best = max(sr for _, sr in evals)
+    at40 = [sr for s, sr in evals if s <= 0.4 * total_steps]
+    reach = [s for s, sr in evals if sr >= 0.7]
+    return {
+        "best_success": best,
+        "success_at_40pct": at40[-1] if at40 else None,
+        "steps_to_70pct": reach[0] if reach else None,
+    }
+
+
+@torch.no_grad()
+def evaluate(model, task: str, num_envs: int, seed: int, threads: int) -> dict[str, float]:
+    """One deterministic episode on each of `num_envs` fresh copies: success rate, return."""
+    from pipeline.sim.batch import BatchedSim
+
+    with BatchedSim(task, num_envs=num_envs, seed=seed, threads=threads) as sim:
+        res = sim.reset()
+        finished = torch.zeros(num_envs, dtype=torch.bool)
+        success = torch.zeros(num_envs, dtype=torch.bool)
+        ret = torch.zeros(num_envs)
+        for _ in range(sim.cfg.episode_steps + 1):
+            res = sim.step(model.act(res.privileged, deterministic=True))
+            ret += res.reward * ~finished
+            done = res.terminated | res.truncated
+            success |= res.success & ~finished
+            finished |= done
+            if finished.all():
+                break
+    return {"eval_success": float(success.float().mean()), "eval_return": float(ret.mean())}
+
+
+class _Log:
+    """metrics.jsonl + TensorBoard; on resume both drop what came after the checkpoint."""
+
+    def __init__(self, run_dir: Path, resume_step: int | None):
+        self.path = run_dir / "metrics.jsonl"
+        self.records: list[dict] = []
+        if resume_step is not None and self.path.exists():
+            for line in self.path.read_text().splitlines():
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError:
+                    continue  # a line cut by the kill
+                if rec.get("step", 0) <= resume_step:
+                    self.records.append(rec)
+        self._rewrite()
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=resume_step)
+
+    def _rewrite(self) -> None:
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in self.records))
+        tmp.replace(self.path)
+
+    def add(self, rec: dict) -> None:
+        self.records.append(rec)
+        with self.path.open("a") as f:
+            f.write(json.dumps(rec) + "\n")
+        for k, v in rec.items():
+            if k != "step" and isinstance(v, (int, float)) and math.isfinite(v):
+                self.tb.add_scalar(k, v, rec["step"])
+
+    def close(self) -> None:
+        self.tb.close()
+
+
+def plot_curves(records: list[dict], path: Path, title: str) -> None:
+    """Learning curves as a PNG (written atomically)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    ev = [r for r in records if "eval_success" in r]
+    ax = axes[0]
+    ax.plot([r["step"] for r in ev], [r["eval_success"] for r in ev], "o-", label="evaluation")
+    tr = [r for r in records if r.get("train_success") is not None]
+    ax.plot([r["step"] for r in tr], [r["train_success"] for r in tr], alpha=0.6, label="training")
+    ax.set(xlabel="environment steps", ylabel="success rate", ylim=(-0.02, 1.02), title=title)
+    ax.legend()
+    ax = axes[1]
+    ret = [r for r in records if r.get("episode_return") is not None]
+    ax.plot([r["step"] for r in ret], [r["episode_return"] for r in ret])
+    ax.set(xlabel="environment steps", ylabel="task return per episode (training)")
+    ax = axes[2]
+    keys = sorted({k for r in records for k in r if k.startswith("bonus/")})
+    for k in keys:
+        pts = [(r["step"], r[k]) for r in records if k in r]
+        ax.plot(*zip(*pts, strict=True), label=k[len("bonus/") :])
+    ax.set(xlabel="environment steps", ylabel="mean per step", title="bonus terms")
+    if keys:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+class TeacherRun:
+    """One training run: simulation, PPO learner and bonus, with checkpoint and resume."""
+
+    def __init__(self, cfg: TeacherConfig):
+        from pipeline.sim.batch import BatchedSim
+        from pipeline.teacher.bonuses import METHODS, explore_context, make_bonus
+
+        get_task_class(cfg.task)  # clear error on a wrong task name before any work
+        if cfg.method not in METHODS:
+            raise ValueError(f"unknown method {cfg.method!r}; choose from {', '.join(METHODS)}")
+        if cfg.total_steps < 1 or cfg.num_envs < 1:
+            raise ValueError("total_steps and num_envs must be positive")
+        self.cfg = cfg
+        self.dir = cfg.run_dir()
+        self.ckpt = self.dir / "last.safetensors"
+        if not cfg.resume and self.ckpt.exists():
+            raise FileExistsError(
+                f"{self.dir} already holds a run; pass --resume to continue it, or choose "
+                "another --out or --seed"
+            )
+        if cfg.resume and not self.ckpt.exists():
+            raise CheckpointError(f"--resume: no checkpoint at {self.ckpt}")
+        torch.manual_seed(cfg.seed)
+        self.sim = BatchedSim(cfg.task, num_envs=cfg.num_envs, seed=cfg.seed, threads=cfg.threads)
+        self.ppo = PPO(
+            self.sim.task.privileged_dim, self.sim.task.action_dim, cfg.num_envs, cfg.ppo
+        )
+        self.bonus = make_bonus(cfg.method, explore_context(self.sim), seed=cfg.seed)
+        self.step = 0
+        self.iteration = 0
+        self.evals: list[tuple[int, float]] = []
+        self.best = -1.0
+        if cfg.resume:
+            self.load(self.ckpt)
+            # Fresh episodes after a resume, seeded apart from the ones already played.
+            self.sim.close()
+            self.sim = BatchedSim(
+                cfg.task,
+                num_envs=cfg.num_envs,
+                seed=cfg.seed + 7919 * self.iteration,
+                threads=cfg.threads,
+            )
+
+    # ----- checkpoints ------------------------------------------------------------------------
+    def state(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+        tensors = state_tensors(self.ppo.model, "policy") | state_tensors(self.bonus, "bonus")
+        meta: dict[str, Any] = {}
+        t, m = optimizer_tensors(self.ppo.optimizer, "opt/ppo")
+        tensors |= t
+        meta["opt/ppo"] = m
+        for name, opt in module_optimizers(self.bonus).items():
+            t, m = optimizer_tensors(opt, f"opt/bonus/{name}")
+            tensors |= t
+            meta[f"opt/bonus/{name}"] = m
+        tensors["rng/torch"] = torch.get_rng_state()
+        meta.update(
+            task=self.cfg.task,
+            method=self.cfg.method,
+            obs_dim=self.ppo.model.obs_dim,
+            action_dim=self.ppo.model.action_dim,
+            hidden=list(self.cfg.ppo.hidden),
+            step=self.step,
+            iteration=self.iteration,
+            lr=self.ppo.lr,
+            evals=self.evals,
+            best=self.best,
+        )
+        return tensors, meta
+
+    def save(self, path: Path) -> None:
+        save_checkpoint(path, *self.state())
+
+    def load(self, path: Path) -> None:
+        tensors, meta = load_checkpoint(path)
+        for key, want in (("task", self.cfg.task), ("method", self.cfg.method)):
+            if meta.get(key) != want:
+                raise CheckpointError(f"{path} is a {key} {meta.get(key)!r} run, not {want!r}")
+        load_state(self.ppo.model, tensors, "policy")
+        load_state(self.bonus, tensors, "bonus")
+        load_optimizer(self.ppo.optimizer, tensors, meta["opt/ppo"], "opt/ppo")
+        for name, opt in module_optimizers(self.bonus).items():
+            load_optimizer(opt, tensors, meta[f"opt/bonus/{name}"], f"opt/bonus/{name}")
+        torch.set_rng_state(tensors["rng/torch"])
+        self.step, self.iteration = int(meta["step"]), int(meta["iteration"])
+        self.ppo.lr = float(meta["lr"])
+        self.evals = [(int(s), float(sr)) for s, sr in meta["evals"]]
+        self.best = float(meta["best"])
+
+    # ----- training ---------------------------------------------------------------------------
+    def rollout(self, obs: torch.Tensor, tally: dict) -> torch.Tensor:
+        """Fill the PPO buffer; returns the observation after the last step."""
+        ppo, w, gamma = self.ppo, self.cfg.bonus_weight, self.cfg.ppo.gamma
+        for _ in range(self.cfg.ppo.rollout_steps):
+            action, logp, value, mu = ppo.act(obs)
+            res = self.sim.step(action.clamp(-1.0, 1.0))
+            done = res.terminated | res.truncated
+            bonus, terms = self.bonus.compute(res.explore, done, obs, action.clamp(-1.0, 1.0))
+            reward = res.reward + w * bonus
+            if self.cfg.ppo.bootstrap_truncated:
+                reward = reward + gamma * value * (res.truncated & ~res.terminated)
+            if not torch.isfinite(reward).all():
+                raise FloatingPointError(
+                    f"non-finite reward at step {self.step} (bonus {self.cfg.method}); "
+                    f"the last checkpoint {self.ckpt} is intact"
+                )
+            ppo.buffer.add(obs, action, logp, value, reward, done, mu)
+            tally["ep_return"] += res.reward
+            tally["bonus"] += float(bonus.mean())
+            for k, v in terms.items():
+                tally["terms"][k] = tally["terms"].get(k, 0.0) + float(v.float().mean())
+            if done.any():
+                tally["episodes"] += int(done.sum())
+                tally["successes"] += int(res.success.sum())
+                tally["returns"] += float(tally["ep_return"][done].sum())
+                tally["ep_return"][done] = 0.0
+            tally["steps"] += 1
+            obs = res.privileged
+        return obs
+
+    def run(self) -> dict[str, Any]:
+        cfg = self.cfg
+        self.dir.mkdir(parents=True, exist_ok=True)
+        (self.dir / "config.json").write_text(json.dumps(_jsonable(cfg), indent=2))
+        log = _Log(self.dir, self.step if cfg.resume else None)
+        per_iter = cfg.num_envs * cfg.ppo.rollout_steps
+        eval_every = cfg.eval_every or max(per_iter, cfg.total_steps // 20)
+        next_eval = (self.step // eval_every + 1) * eval_every if self.step else 0
+        bar = None
+        if cfg.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.total_steps, initial=self.step, unit="step", dynamic_ncols=True)
+        obs = self.sim.reset().privileged
+        tally = {"ep_return": torch.zeros(cfg.num_envs), "episodes": 0, "successes": 0}
+        tally |= {"returns": 0.0, "bonus": 0.0, "terms": {}, "steps": 0}
+        t_start, last_ckpt, sr = time.perf_counter(), time.perf_counter(), float("nan")
+
+        def maybe_evaluate(rec: dict) -> None:
+            nonlocal next_eval
+            if self.step >= next_eval or self.step >= cfg.total_steps:
+                ev = evaluate(
+                    self.ppo.model, cfg.task, cfg.eval_envs, 10_000 + cfg.seed, cfg.threads
+                )
+                rec |= ev
+                self.evals.append((self.step, ev["eval_success"]))
+                if ev["eval_success"] > self.best:
+                    self.best = ev["eval_success"]
+                    self.save(self.dir / "best.safetensors")
+                while next_eval <= self.step:
+                    next_eval += eval_every
+
+        try:
+            if self.step == 0:  # the untrained policy, as the curves' first point
+                rec0: dict[str, Any] = {}
+                maybe_evaluate(rec0)
+                log.add({"step": 0, "iteration": 0, **rec0})
+            while self.step < cfg.total_steps:
+                rec: dict[str, Any] = {}
+                t0 = time.perf_counter()
+                torch.set_num_threads(1)  # small per-step tensors: one thread is faster
+                obs = self.rollout(obs, tally)
+                t1 = time.perf_counter()
+                torch.set_num_threads(max(1, cfg.threads))
+                rec |= {f"ppo/{k}": v for k, v in self.ppo.update(obs).items()}
+                rec |= {f"bonus_update/{k}": v for k, v in self.bonus.update().items()}
+                t2 = time.perf_counter()
+                self.step += per_iter
+                self.iteration += 1
+                steps = max(tally["steps"], 1)
+                train_sr = tally["successes"] / tally["episodes"] if tally["episodes"] else None
+                rec |= {
+                    "train_success": train_sr,
+                    "episode_return": tally["returns"] / tally["episodes"]
+                    if tally["episodes"]
+                    else None,
+                    "bonus/total": tally["bonus"] / steps,
+                    **{f"bonus/{k}": v / steps for k, v in tally["terms"].items()},
+                    "steps_per_s": per_iter / (t2 - t0),
+                    "rollout_s": t1 - t0,
+                    "update_s": t2 - t1,
+                }
+                if train_sr is not None:
+                    tally["episodes"] = tally["successes"] = 0
+                    tally["returns"] = 0.0
+                tally["bonus"], tally["terms"], tally["steps"] = 0.0, {}, 0
+                maybe_evaluate(rec)
+                log.add({"step": self.step, "iteration": self.iteration, **rec})
+                if "eval_success" in rec:
+                    sr = rec["eval_success"]
+                now = time.perf_counter()
+                if "eval_success" in rec or now - last_ckpt > cfg.checkpoint_seconds:
+                    self.save(self.ckpt)
+                    plot_curves(
+                        log.records, self.dir / "learning_curve.png", f"{cfg.task} / {cfg.method}"
+                    )
+                    last_ckpt = now
+                if bar is not None:
+                    bar.update(per_iter)
+                    bar.set_postfix(
+                        eval_sr=f"{sr:.2f}",
+                        train_sr=f"{train_sr or 0:.2f}",
+                        sps=f"{rec['steps_per_s']:.0f}",
+                    )
+        finally:
+            if bar is not None:
+                bar.close()
+            self.sim.close()
+        self.save(self.ckpt)
+        plot_curves(log.records, self.dir / "learning_curve.png", f"{cfg.task} / {cfg.method}")
+        log.close()
+        summary = {
+            "task": cfg.task,
+            "method": cfg.method,
+            "seed": cfg.seed,
+            "steps": self.step,
+            "wall_s": time.perf_counter() - t_start,
+            **paper_figures(self.evals, cfg.total_steps),
+            "evals": self.evals,
+        }
+        tmp = self.dir / "summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2))
+        tmp.replace(self.dir / "summary.json")
+        return summary
+
+
+def run_teacher(cfg: TeacherConfig) -> dict[str, Any]:
+    """Train, then print the one-line summary and the output paths."""
+    summary = TeacherRun(cfg).run()
+    d = cfg.run_dir()
+
+    def pct(x):
+        return "n/a" if x is None else f"{100 * x:.0f}%"
+
+    reach = summary["steps_to_70pct"]
+    print(
+        f"{cfg.task}/{cfg.method} seed {cfg.seed}: best success {pct(summary['best_success'])}, "
+        f"at 40% of training {pct(summary['success_at_40pct'])}, steps to 70% "
+        f"{'not reached' if reach is None else f'{reach:,}'} ({summary['steps']:,} steps in "
+        f"{summary['wall_s']:.0f} s)"
+    )
+    print(f"  checkpoint  {d / 'last.safetensors'}  (best: {d / 'best.safetensors'})")
+    print(f"  metrics     {d / 'metrics.jsonl'}  (TensorBoard: {d / 'tb'})")
+    print(f"  curve       {d / 'learning_curve.png'}")
+    return summary

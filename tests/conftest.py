@@ -1,0 +1,3 @@
+"""Test set-up: `pipeline` is imported before anything loads torch (it sets OpenMP waits)."""
+
+import pipeline  # noqa: F401

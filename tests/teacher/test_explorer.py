@@ -1,0 +1,244 @@
+"""ContactExplorer's equations on hand-made inputs, and the learned state hash."""
+
+import math
+
+import pytest
+import torch
+
+import pipeline  # noqa: F401  (configures OpenMP before torch loads)
+from pipeline.teacher.explorer import (
+    ContactExplorer,
+    ContactExplorerConfig,
+    ExploreContext,
+    segment_hits_boxes,
+)
+from pipeline.teacher.state_hash import StateHash, StateHashConfig
+
+# Four surface points on the plane z = 0 (normals +z), two regions; two fingers of two
+# keypoints each.
+POINTS = torch.tensor([[0.0, 0, 0], [0.01, 0, 0], [0.2, 0, 0], [0.21, 0, 0]])
+NORMALS = torch.tensor([[0.0, 0, 1]] * 4)
+REGIONS = torch.tensor([0, 0, 1, 1])
+FAR = torch.tensor([0.0, 0.0, 5.0])
+
+
+def context(n: int = 2) -> ExploreContext:
+    return ExploreContext(
+        num_envs=n,
+        keypoint_finger=torch.tensor([0, 0, 1, 1]),
+        surface_points=POINTS,
+        surface_normals=NORMALS,
+        surface_regions=REGIONS,
+        num_regions=2,
+        contact_distance=0.005,
+        contact_force=0.01,
+        privileged_dim=4,
+        action_dim=2,
+        kernel_scale=0.03,
+    )
+
+
+def explorer(**cfg) -> ContactExplorer:
+    return ContactExplorer(context(), ContactExplorerConfig(**cfg), seed=0)
+
+
+def explore(kp: torch.Tensor, force: torch.Tensor, kp_normal=None, obstacles=None) -> dict:
+    """An explore group for keypoints kp (N, 4, 3) with the object at the origin."""
+    n = kp.shape[0]
+    dist = torch.cdist(kp, POINTS[None].expand(n, -1, -1)).amin(-1)
+    pose = torch.tensor([0.0, 0, 0, 1, 0, 0, 0]).expand(n, 7).clone()
+    if kp_normal is None:
+        kp_normal = torch.tensor([0.0, 0, -1]).expand(n, 4, 3)  # palms facing down
+    return {
+        "keypoints": kp,
+        "keypoint_normals": kp_normal,
+        "keypoint_force": force,
+        "keypoint_distance": dist,
+        "object_pose": pose,
+        "object_rot": torch.eye(3).expand(n, 3, 3),
+        "object_scale": torch.ones(n),
+        "goal_pose": pose.clone(),
+        "obstacles": torch.zeros(n, 0, 15) if obstacles is None else obstacles,
+    }
+
+
+def touching(point: int | None, n: int = 2) -> dict:
+    """Keypoint 0 (finger 0) pressing on surface point `point` in every copy; the rest far."""
+    kp = FAR.expand(n, 4, 3).clone()
+    force = torch.zeros(n, 4)
+    if point is not None:
+        kp[:, 0] = POINTS[point] + torch.tensor([0.0, 0, 0.002])
+        force[:, 0] = 1.0
+    return explore(kp, force)
+
+
+NOT_DONE = torch.zeros(2, dtype=torch.bool)
+DONE = torch.ones(2, dtype=torch.bool)
+
+
+def test_contact_query_finds_the_touched_region_and_needs_force():
+    ce = explorer()
+    ex = touching(2)
+    local = ce.to_object_frame(ex)
+    contact, k_f, l_f = ce.contact_query(
+        ex["keypoint_distance"], ex["keypoint_force"], local["keypoints"], ex["object_scale"]
+    )
+    assert contact[:, 0].all() and not contact[:, 1].any()
+    assert (k_f[:, 0] == 1).all() and (l_f[:, 0] == 0).all()
+    ex["keypoint_force"][:] = 0.001  # close but not pressing: no contact
+    contact, _, _ = ce.contact_query(
+        ex["keypoint_distance"], ex["keypoint_force"], local["keypoints"], ex["object_scale"]
+    )
+    assert not contact.any()
+
+
+def test_novel_contact_pays_more_than_a_repeated_one():
+    # One counter, so the hash's online statistics cannot move the copies between clusters.
+    ce = explorer(use_energy=False, state_conditioned=False)
+    # Both copies touch the same (cluster, finger, region) in one batched step: each sees
+    # the count after both increments, C = 2, and is paid alpha * g(2) / F.
+    first, _ = ce.compute(touching(0), DONE)
+    assert first == pytest.approx(torch.full((2,), 200 * (1 / math.sqrt(3)) / 2))
+    # Next episode, same finger and region (C = 4) ...
+    again, _ = ce.compute(touching(0), DONE)
+    # ... pays less than a contact on a region never touched.
+    novel, _ = ce.compute(touching(2), DONE)
+    assert (again < first).all() and (novel > again).all()
+    assert novel == pytest.approx(first)
+    assert ce.counts[0, 0].tolist() == [4.0, 2.0]  # both copies counted
+
+
+def test_progress_shaping_pays_improvements_only_and_restarts_each_episode():
+    ce = explorer(use_energy=False, state_conditioned=False)
+    ce.counts[0, 0, 0] = 10.0  # region 0 is well explored, region 1 is not
+    r1, _ = ce.compute(touching(0), NOT_DONE)
+    r2, _ = ce.compute(touching(0), NOT_DONE)  # lower score than the episode's best: nothing
+    r3, _ = ce.compute(touching(None), NOT_DONE)
+    r4, _ = ce.compute(touching(2), DONE)  # a better (novel) contact in the episode pays
+    r5, _ = ce.compute(touching(0), NOT_DONE)  # new episode: measured from zero again
+    assert (r1 > 0).all() and (r2 == 0).all() and (r3 == 0).all()
+    assert (r4 > 0).all() and (r5 > 0).all()
+
+
+def test_energy_progress_pays_only_when_the_hand_gets_closer():
+    ce = explorer(use_contact=False)
+    rewards = []
+    for z in (0.1, 0.05, 0.08, 0.02):
+        kp = FAR.expand(2, 4, 3).clone()
+        kp[:, 0] = torch.tensor([0.0, 0, z])
+        kp[:, 2] = torch.tensor([0.2, 0, z])
+        r, _ = ce.compute(explore(kp, torch.zeros(2, 4)), NOT_DONE)
+        rewards.append(r[0].item())
+    assert rewards[0] > 0 and rewards[1] > 0 and rewards[2] == 0 and rewards[3] > 0
+
+
+def energy_of(ce, kp0, normal0=None, obstacles=None):
+    kp = FAR.expand(1, 4, 3).clone()
+    kp[0, 0] = kp0
+    nrm = torch.tensor([0.0, 0, -1]).expand(1, 4, 3).clone()
+    if normal0 is not None:
+        nrm[0, 0] = normal0
+    ex = explore(kp, torch.zeros(1, 4), nrm, obstacles)
+    local = ce.to_object_frame(ex)
+    l_f = torch.tensor([[0, 2]])
+    pick = l_f[..., None].expand(1, 2, 3)
+    return ce.energy(
+        torch.zeros(1, dtype=torch.long),
+        local["keypoints"].gather(1, pick),
+        local["keypoint_normals"].gather(1, pick),
+        ex["object_scale"],
+        local.get("obstacles"),
+    )[0, 0].item()
+
+
+def test_energy_matches_the_formula_on_a_hand_made_case():
+    ce = ContactExplorer(context(1), ContactExplorerConfig(occlusion="off"))
+    kp = torch.tensor([0.005, 0.0, 0.03])
+    want = 0.0
+    for p in POINTS:
+        d = (kp - p).norm()
+        w_obj = max(0.0, float((kp - p) @ torch.tensor([0.0, 0, 1]) / d))
+        want += w_obj * 1.0 * math.exp(-float(d) / 0.03)  # w_kp = 1, g(0) = 1
+    assert energy_of(ce, kp) == pytest.approx(want, rel=1e-4)
+
+
+@pytest.mark.parametrize("occlusion", ["region", "point"])
+def test_occluded_and_back_facing_points_add_no_energy(occlusion):
+    ce = ContactExplorer(context(1), ContactExplorerConfig(occlusion=occlusion))
+    above = torch.tensor([0.005, 0.0, 0.03])
+    assert energy_of(ce, above) > 0.1
+    # Behind the surface (the points face away from the keypoint).
+    assert energy_of(ce, torch.tensor([0.005, 0.0, -0.03])) == 0.0
+    # Palm facing away from the surface.
+    assert energy_of(ce, above, normal0=torch.tensor([0.0, 0, 1])) == 0.0
+    # A thin plate between the keypoint and the surface points.
+    plate = torch.cat([torch.tensor([0.1, 0, 0.015, 0.5, 0.5, 0.002]), torch.eye(3).flatten()])
+    assert energy_of(ce, above, obstacles=plate.expand(1, 1, 15)) == 0.0
+    # The same plate off to the side blocks nothing.
+    side = plate.clone()
+    side[0] = 2.0
+    assert energy_of(ce, above, obstacles=side.expand(1, 1, 15)) == pytest.approx(
+        energy_of(ce, above)
+    )
+
+
+def test_energy_prefers_less_explored_regions():
+    ce = ContactExplorer(context(1), ContactExplorerConfig(occlusion="off"))
+    over_region0 = torch.tensor([0.005, 0.0, 0.01])
+    e0 = energy_of(ce, over_region0)
+    ce.counts[0, 0, 0] = 99.0  # finger 0 has touched region 0 a lot
+    assert energy_of(ce, over_region0) == pytest.approx(e0 * 0.1, rel=1e-3)
+
+
+def test_segment_box_test():
+    box = torch.cat([torch.zeros(3), torch.full((3,), 0.5), torch.eye(3).flatten()])
+    boxes = box.expand(1, 1, 15)
+    start = torch.tensor([[[-2.0, 0, 0], [-2.0, 2, 0]]])
+    end = torch.tensor([[[2.0, 0, 0], [-1.0, 0, 0], [2.0, 2, 0]]])
+    hit = segment_hits_boxes(start, end, boxes)[0]
+    assert hit.tolist() == [[True, False, False], [False, False, False]]  # misses pass by
+    # A segment ending on a box face (an object resting on a table) is not blocked.
+    on_face = segment_hits_boxes(
+        torch.tensor([[[0.0, 0, 2]]]), torch.tensor([[[0.0, 0, 0.5]]]), boxes
+    )
+    assert not on_face.any()
+
+
+def test_counters_are_kept_per_state_cluster():
+    ce = explorer(use_energy=False)
+    ce.hash.hash = lambda states: torch.tensor([3, 7])  # copy 0 in cluster 3, copy 1 in 7
+    ce.compute(touching(0), DONE)
+    ce.compute(touching(0), DONE)
+    assert ce.counts[3, 0, 0] == 2 and ce.counts[7, 0, 0] == 2
+    assert ce.counts.sum() == 4
+    single = explorer(use_energy=False, state_conditioned=False)
+    single.compute(touching(0), DONE)
+    assert single.counts.shape[0] == 1 and single.counts[0, 0, 0] == 2
+
+
+def test_hash_gives_one_cluster_for_identical_states_and_separates_different_ones():
+    torch.manual_seed(0)
+    h = StateHash(12, StateHashConfig(bits=5, epochs=20, buffer_size=2048), seed=0)
+    a = torch.zeros(12)
+    b = torch.cat([torch.ones(6), -torch.ones(6)]) * 3.0
+    states = torch.cat([a + 0.05 * torch.randn(500, 12), b + 0.05 * torch.randn(500, 12)])
+    h.observe(states)
+    first = h.update()
+    for _ in range(10):
+        last = h.update()
+    assert last["loss"] < first["loss"]
+    ids = h.hash(torch.stack([a, a, b, b]))
+    assert ids[0] == ids[1] and ids[2] == ids[3]
+    assert ids[0] != ids[2]
+    # Small noise around a state stays in its cluster.
+    noisy = h.hash(a + 0.01 * torch.randn(50, 12))
+    assert (noisy == ids[0]).float().mean() > 0.9
+
+
+def test_diagnostics_report_coverage_clusters_and_finger_rates():
+    ce = explorer()
+    ce.compute(touching(0), NOT_DONE)
+    d = ce.update()
+    assert d["coverage"] == pytest.approx(1 / (32 * 2 * 2))
+    assert d["clusters_in_use"] >= 1
+    assert d["contact_rate_finger0"] == 1.0 and d["contact_rate_finger1"] == 0.0

@@ -1,0 +1,106 @@
+"""The `pipeline teacher` runner: tiny end-to-end runs, outputs, resume, bad input."""
+
+import json
+
+import pytest
+import torch
+
+from pipeline.cli import main
+from pipeline.teacher.bonuses import METHODS
+from pipeline.teacher.checkpoint import CheckpointError
+from pipeline.teacher.ppo import PPOConfig
+from pipeline.teacher.train import TeacherConfig, TeacherRun, paper_figures
+
+TINY = dict(task="box_push", num_envs=4, eval_envs=2, threads=1, progress=False)
+SMALL_PPO = PPOConfig(hidden=(32, 32), epochs=1, minibatches=1)
+
+
+def tiny(tmp_path, **kw) -> TeacherConfig:
+    args = {**TINY, "out": tmp_path, "total_steps": 64, "ppo": SMALL_PPO, **kw}
+    return TeacherConfig(**args)
+
+
+def test_cli_teacher_runs_end_to_end(tmp_path, capsys):
+    main(
+        [
+            "teacher", "--task", "box_push", "--num-envs", "4", "--total-steps", "128",
+            "--eval-envs", "2", "--threads", "1", "--out", str(tmp_path), "--no-progress",
+            "--ppo.hidden", "32", "32",
+        ]
+    )  # fmt: skip
+    d = tmp_path / "box_push" / "contact_explorer" / "seed0"
+    for name in ("last.safetensors", "best.safetensors", "learning_curve.png", "summary.json"):
+        assert (d / name).is_file(), name
+    assert any((d / "tb").iterdir())
+    recs = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in recs if "ppo/kl" in r] == [64, 128]
+    assert "bonus/contact_reward" in recs[1] and "bonus_update/coverage" in recs[1]
+    out = capsys.readouterr().out
+    assert "best success" in out and str(d / "learning_curve.png") in out
+    summary = json.loads((d / "summary.json").read_text())
+    assert summary["steps"] == 128 and [s for s, _ in summary["evals"]] == [0, 64, 128]
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_every_method_trains_and_checkpoints(tmp_path, method):
+    summary = TeacherRun(tiny(tmp_path, method=method)).run()
+    assert summary["steps"] == 64
+    assert (tmp_path / "box_push" / method / "seed0" / "last.safetensors").is_file()
+
+
+def test_resume_restores_counters_hash_and_normalisers_exactly(tmp_path):
+    first = TeacherRun(tiny(tmp_path, total_steps=128))
+    first.run()
+    resumed = TeacherRun(tiny(tmp_path, total_steps=192, resume=True))
+    assert resumed.step == 128 and resumed.iteration == 2
+    a, b = first.bonus.state_dict(), resumed.bonus.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert first.bonus.counts.sum() == resumed.bonus.counts.sum()
+    pa, pb = first.ppo.model.state_dict(), resumed.ppo.model.state_dict()
+    assert all(torch.equal(pa[k], pb[k]) for k in pa)  # incl. obs / value normalisers
+    oa, ob = first.ppo.optimizer.state_dict(), resumed.ppo.optimizer.state_dict()
+    assert all(
+        torch.equal(oa["state"][i][k], ob["state"][i][k])
+        for i in oa["state"]
+        for k in oa["state"][i]
+    )
+    assert resumed.ppo.lr == first.ppo.lr
+    hash_a = first.bonus.hash.optimizer.state_dict()["state"]
+    hash_b = resumed.bonus.hash.optimizer.state_dict()["state"]
+    assert all(torch.equal(hash_a[i]["exp_avg"], hash_b[i]["exp_avg"]) for i in hash_a)
+    resumed.run()
+    d = tmp_path / "box_push" / "contact_explorer" / "seed0"
+    steps = [json.loads(x)["step"] for x in (d / "metrics.jsonl").read_text().splitlines()]
+    trained = [s for s in steps if s > 0]
+    assert trained == sorted(set(trained)) and trained[-1] == 192  # no step logged twice
+
+
+def test_an_existing_run_is_not_overwritten(tmp_path):
+    TeacherRun(tiny(tmp_path)).run()
+    with pytest.raises(FileExistsError, match="--resume"):
+        TeacherRun(tiny(tmp_path))
+
+
+def test_bad_input_gets_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match="unknown task"):
+        TeacherRun(tiny(tmp_path, task="nope"))
+    with pytest.raises(ValueError, match="unknown method"):
+        TeacherRun(tiny(tmp_path, method="nope"))
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        TeacherRun(tiny(tmp_path, resume=True))
+    TeacherRun(tiny(tmp_path)).run()
+    ckpt = tmp_path / "box_push" / "contact_explorer" / "seed0" / "last.safetensors"
+    good = ckpt.read_bytes()
+    ckpt.write_bytes(good[: len(good) // 3])
+    with pytest.raises(CheckpointError, match="corrupt"):
+        TeacherRun(tiny(tmp_path, resume=True))
+    ckpt.write_bytes(good)
+    with pytest.raises(CheckpointError, match="shape"):
+        TeacherRun(tiny(tmp_path, resume=True, ppo=PPOConfig(hidden=(16, 16))))
+
+
+def test_paper_figures():
+    evals = [(0, 0.0), (400, 0.5), (600, 0.75), (1000, 0.9)]
+    f = paper_figures(evals, 1000)
+    assert f == {"best_success": 0.9, "success_at_40pct": 0.5, "steps_to_70pct": 600}
+    assert paper_figures([(0, 0.1)], 10)["steps_to_70pct"] is None
