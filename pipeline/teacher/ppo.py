@@ -32,9 +32,9 @@ class PPOConfig:
     value_coef: float = 1.0
     entropy_coef: float = 0.0
     lr: float = 5e-4
-    lr_min: float = 1e-6
-    lr_max: float = 1e-2
-    kl_target: float = 0.016  # lr / 1.5 above 2x this KL, x 1.5 below half of it
+    lr_min: float = 1e-5
+    lr_max: float = 2e-3
+    kl_target: float = 0.016  # after each epoch: lr / 1.5 above 2x this KL, x 1.5 below 1/2
     max_grad_norm: float = 1.0
     init_log_std: float = 0.0
     bootstrap_truncated: bool = True  # time-limit ends pay gamma * V(s) instead of zero
@@ -175,6 +175,7 @@ class PPO:
         stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "kl": 0.0, "clip_frac": 0.0}
         steps = 0
         for _ in range(cfg.epochs):
+            epoch_kl, epoch_steps = 0.0, 0
             perm = torch.randperm(total)
             for start in range(0, total, mb):
                 idx = perm[start : start + mb]
@@ -207,19 +208,23 @@ class PPO:
                         .sum(-1)
                         .mean()
                     )
-                    # KL-adaptive learning rate, applied per minibatch.
-                    if kl > 2.0 * cfg.kl_target:
-                        self.lr = max(self.lr / 1.5, cfg.lr_min)
-                    elif kl < 0.5 * cfg.kl_target:
-                        self.lr = min(self.lr * 1.5, cfg.lr_max)
-                    for g in self.optimizer.param_groups:
-                        g["lr"] = self.lr
                 stats["policy_loss"] += float(pg.detach())
                 stats["value_loss"] += float(vl.detach())
                 stats["entropy"] += float(ent.detach())
                 stats["kl"] += float(kl)
+                epoch_kl += float(kl)
+                epoch_steps += 1
                 stats["clip_frac"] += float(((ratio - 1).abs() > cfg.clip).float().mean())
                 steps += 1
+            # KL-adaptive learning rate from the epoch's mean KL (per minibatch, the
+            # multiplicative rule overshoots both ways within one update).
+            epoch_kl /= max(epoch_steps, 1)
+            if epoch_kl > 2.0 * cfg.kl_target:
+                self.lr = max(self.lr / 1.5, cfg.lr_min)
+            elif epoch_kl < 0.5 * cfg.kl_target:
+                self.lr = min(self.lr * 1.5, cfg.lr_max)
+            for g in self.optimizer.param_groups:
+                g["lr"] = self.lr
         # Observation statistics move after the epochs, so every ratio starts at exactly 1.
         m.obs_norm.update(obs)
         buf.t = 0

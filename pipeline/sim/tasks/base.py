@@ -69,6 +69,7 @@ class TaskConfig:
     w_success: float = 4000.0
     success_threshold: float = 0.075  # d_thres (m)
     success_hold_steps: int = 5  # steps the goal must hold before the success bonus
+    success_needs_contact: bool = True  # the goal only counts while the hand touches the object
     reach_init: float = 0.30  # initial per-keypoint running minimum (m)
     goal_init: float = 0.60  # initial object-to-goal running minimum (m)
     # Contact thresholds shared with ContactExplorer's ContactQuery.
@@ -476,7 +477,9 @@ def reward_terms(
     d_goal = torch.linalg.norm(obj_pos - goal_pos, dim=1)
     target = gate * torch.clamp(state.goal_min - d_goal, min=0.0)
     state.goal_min = torch.where(gate, torch.minimum(state.goal_min, d_goal), state.goal_min)
-    at_goal = gate & (d_goal <= cfg.success_threshold)
+    at_goal = d_goal <= cfg.success_threshold
+    if cfg.success_needs_contact:
+        at_goal = at_goal & gate
     state.hold = torch.where(at_goal, state.hold + 1, torch.zeros_like(state.hold))
     success = state.hold >= cfg.success_hold_steps
     terms = {

@@ -37,6 +37,9 @@ class BoxPushConfig(TaskConfig):
     ball_damping: float = 200.0
     step_scale: float = 0.3  # m of ball target motion per control step at |action| = 1
     success_threshold: float = 0.5
+    # As in the authors' implementation: the box at the goal is a success, touching or not.
+    success_needs_contact: bool = False
+    success_hold_steps: int = 1
     reach_init: float = 4.0
     goal_init: float = 3.5
     contact_distance: float = 0.12  # surface points on a 2 m box are ~0.15 m apart

@@ -1,0 +1,97 @@
+"""Teacher methods compared at one budget: success figures, wall-clock, learning curves.
+
+Defaults reproduce the paper's object-state diagnostic: Box Push, `contact_explorer`
+against the `single_state` ablation, 3 seeds each (paper: 100% against 18%). The same
+script runs the Retrieval comparison:
+    python benchmarks/teacher_comparison.py --task retrieval --methods contact_explorer tr \
+        --seeds 0 --total-steps 3000000
+Each run is a normal `pipeline teacher` run under --out (resumable); a finished run is
+read back instead of trained again, so two invocations with --threads 1 and different
+--methods can share a 2-core machine and a third one prints the table. Prints one line
+per run and the mean per method, and writes an overlay of the evaluation curves as PNG.
+"""
+
+from __future__ import annotations
+
+import pipeline  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+import argparse
+import json
+import statistics
+from pathlib import Path
+
+from pipeline.teacher.train import TeacherConfig, TeacherRun
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", default="box_push")
+    ap.add_argument("--methods", nargs="+", default=["contact_explorer", "single_state"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    ap.add_argument("--total-steps", type=int, default=1_000_000)
+    ap.add_argument("--num-envs", type=int, default=64)
+    ap.add_argument("--threads", type=int, default=2, help="physics threads per run")
+    ap.add_argument("--out", default="data/benchmarks/teachers")
+    args = ap.parse_args()
+    out = Path(args.out)
+    rows = []
+    for seed in args.seeds:  # seed-major: partial results already compare the methods
+        for method in args.methods:
+            cfg = TeacherConfig(
+                task=args.task,
+                method=method,
+                seed=seed,
+                total_steps=args.total_steps,
+                num_envs=args.num_envs,
+                threads=args.threads,
+                out=out,
+                progress=False,
+            )
+            summary_path = cfg.run_dir() / "summary.json"
+            if summary_path.exists():
+                summary = json.loads(summary_path.read_text())
+            else:
+                resume = (cfg.run_dir() / "last.safetensors").exists()
+                summary = TeacherRun(TeacherConfig(**{**vars(cfg), "resume": resume})).run()
+            rows.append(summary)
+            s70 = summary["steps_to_70pct"]
+            print(
+                f"{args.task} {method:<17} seed {seed}: best {100 * summary['best_success']:5.1f}%"
+                f"  final {100 * summary['evals'][-1][1]:5.1f}%"
+                f"  at 40% {100 * (summary['success_at_40pct'] or 0):5.1f}%"
+                f"  steps to 70% {'-' if s70 is None else f'{s70:,}'}"
+                f"  ({summary['steps']:,} steps, {summary['wall_s'] / 60:.1f} min)",
+                flush=True,
+            )
+    print("mean over seeds:")
+    for method in args.methods:
+        mine = [r for r in rows if r["method"] == method]
+        best = statistics.mean(r["best_success"] for r in mine)
+        final = statistics.mean(r["evals"][-1][1] for r in mine)
+        wall = statistics.mean(r["wall_s"] for r in mine) / 60
+        print(
+            f"  {method:<17} best {100 * best:5.1f}%  final {100 * final:5.1f}%  {wall:.1f} min/run"
+        )
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for i, method in enumerate(args.methods):
+        for j, r in enumerate(x for x in rows if x["method"] == method):
+            steps, sr = zip(*r["evals"], strict=True)
+            ax.plot(steps, sr, color=f"C{i}", alpha=0.8, label=method if j == 0 else None)
+    ax.set(xlabel="environment steps", ylabel="evaluation success rate", ylim=(-0.02, 1.02))
+    ax.set_title(f"{args.task}: {' vs '.join(args.methods)}")
+    ax.legend()
+    fig.tight_layout()
+    png = out / f"{args.task}_{'_vs_'.join(args.methods)}.png"
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=100)
+    (out / f"{args.task}_summary.json").write_text(json.dumps(rows, indent=2))
+    print(f"wrote {png}")
+
+
+if __name__ == "__main__":
+    main()
