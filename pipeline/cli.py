@@ -6,6 +6,7 @@ from typing import Annotated
 
 import tyro
 
+from pipeline.distill.collect import CollectConfig
 from pipeline.sim.demo import SimDemoConfig
 from pipeline.teacher.train import TeacherConfig
 
@@ -34,10 +35,17 @@ def teacher(cfg: Annotated[TeacherConfig, tyro.conf.arg(name="")]) -> None:
     run_teacher(cfg)
 
 
+def collect(cfg: Annotated[CollectConfig, tyro.conf.arg(name="")]) -> None:
+    """Roll a trained teacher out with domain randomisation; keep successes as a LeRobot dataset."""
+    from pipeline.distill.collect import run_collect
+
+    run_collect(cfg)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the console script."""
     tyro.extras.subcommand_cli_from_dict(
-        {"tasks": tasks, "sim-demo": sim_demo, "teacher": teacher},
+        {"tasks": tasks, "sim-demo": sim_demo, "teacher": teacher, "collect": collect},
         description="Sim-to-real pipeline for a LEAP hand on an xArm (ContactExplorer).",
         args=argv,
     )

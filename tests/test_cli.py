@@ -35,4 +35,6 @@ def test_console_script_help_lists_working_stages():
     out = subprocess.run(
         [sys.executable, "-m", "pipeline.cli", "--help"], capture_output=True, text=True, check=True
     ).stdout
-    assert "tasks" in out and "sim-demo" in out
+    for stage in ("tasks", "sim-demo", "teacher", "collect"):
+        assert stage in out, stage
+    assert "distill" not in out and "deploy" not in out  # not built yet: not listed

@@ -38,6 +38,7 @@ class ContactExplorerConfig:
     #   tested once per region centre and applied to the region's points (default: 30x
     #   cheaper, within the cost budget on 2 cores), per surface point (the paper's, exact),
     #   or off
+    occlusion_skip: float = 1e-4  # terms below this fraction of a finger's energy skip the test
     max_scope: Literal["episode", "cluster_finger"] = "episode"  # paper: one running max per
     #   episode; authors' code: per (copy, state cluster, finger)
     use_contact: bool = True  # False: the `energy_only` ablation
@@ -81,33 +82,33 @@ def farthest_point_indices(points: torch.Tensor, k: int) -> torch.Tensor:
     return chosen
 
 
-def segment_hits_boxes(
-    start: torch.Tensor, end: torch.Tensor, boxes: torch.Tensor, eps: float = 1e-4
-) -> torch.Tensor:
-    """(N, F, Q) bool: whether the segment start[n, f] -> end[n, q] crosses any box of copy n.
-
-    start: (N, F, 3), end: (N, Q, 3), boxes: (N, B, 15) centre, half sizes, row-major
-    rotation (box frame -> world), all in one frame. A hit must lie strictly inside (0, 1)
-    along the segment (slab test in each box's frame); `eps` keeps a segment that ends on a
-    box face (an object resting on a floor) clear.
-    """
-    c, h = boxes[..., :3], boxes[..., 3:6]
+def to_box_frames(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    """(N, B, Q, 3) points (N, Q, 3) in the frame of each box (N, B, 15) of their copy."""
     rot = boxes[..., 6:15].reshape(*boxes.shape[:-1], 3, 3)
-    # Both ends in every box frame, axis first so each slab is one contiguous block:
-    # o (3, N, B, F, 1) and e (3, N, B, 1, Q).
-    o = torch.matmul(start[:, None] - c[:, :, None], rot).permute(3, 0, 1, 2)[..., None]
-    e = torch.matmul(end[:, None] - c[:, :, None], rot).permute(3, 0, 1, 2)[..., None, :]
-    hh = h.permute(2, 0, 1)[..., None, None]  # (3, N, B, 1, 1)
-    # 1/0 = inf keeps the slab test right for a segment parallel to a slab (its t bounds
-    # become +-inf); torch.where here would cost more than the whole test on a CPU.
-    inv = (e - o).reciprocal_()  # (3, N, B, F, Q)
-    t1 = (-hh - o) * inv
-    t2 = (hh - o) * inv
+    return torch.matmul(points[:, None] - boxes[..., None, :3], rot)  # row form R^T (p - c)
+
+
+def slab_hits(o: torch.Tensor, e: torch.Tensor, half: torch.Tensor, eps: float = 1e-4):
+    """(...,) bool: the segment o -> e crosses some box; o, e (..., B, 3) in each box's frame,
+    half (..., B, 3) its half sizes. A hit must lie strictly inside (0, 1) along the segment;
+    `eps` keeps a segment that ends on a box face (an object resting on a floor) clear."""
+    # 1/0 = inf keeps the test right for a segment parallel to a slab (its t bounds become
+    # +-inf); torch.where here would cost more than the whole test on a CPU.
+    inv = (e - o).reciprocal_()
+    t1 = (-half - o) * inv
+    t2 = (half - o) * inv
     lo, hi = torch.minimum(t1, t2), torch.maximum(t1, t2)
-    t_near = torch.maximum(torch.maximum(lo[0], lo[1]), lo[2])  # (N, B, F, Q)
-    t_far = torch.minimum(torch.minimum(hi[0], hi[1]), hi[2])
-    hit = (t_far >= t_near) & (t_far > eps) & (t_near < 1.0 - eps)
-    return hit.any(1)
+    t_near = lo.amax(-1)
+    t_far = hi.amin(-1)
+    return ((t_far >= t_near) & (t_far > eps) & (t_near < 1.0 - eps)).any(-1)
+
+
+def segments_hit_boxes(start: torch.Tensor, end: torch.Tensor, boxes: torch.Tensor):
+    """(P,) bool: whether segment start[p] -> end[p] (P, 3) crosses any of boxes[p] (P, B,
+    15): centre, half sizes, row-major rotation (box frame -> world), all in one frame."""
+    o = to_box_frames(start[:, None], boxes)[:, :, 0]
+    e = to_box_frames(end[:, None], boxes)[:, :, 0]
+    return slab_hits(o, e, boxes[..., 3:6])
 
 
 def progress(score: torch.Tensor, best: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -235,33 +236,42 @@ class ContactExplorer(torch.nn.Module):
         e = w_obj.mul_(w_kp).mul_(dist.mul_(rate).exp_()).reshape(n, f, -1)  # (N, F, M)
         occlusion = self.cfg.occlusion if obstacles is not None and obstacles.shape[1] else "off"
         if occlusion == "point":
-            pts = self.points0[None] * sc
-            e = e * ~self.occluded(kp, pts, obstacles, e)
+            e = self._mask_occluded(e, kp, self.points0[None] * sc, obstacles)
         # g(C[s, f, xi(m)]) is constant over a region: sum the energy per region first.
         per_region = (e.reshape(n * f, -1) @ self._region_onehot).reshape(n, f, -1)  # (N,F,K)
         if occlusion == "region":
-            per_region = per_region * ~segment_hits_boxes(kp, self._centers0 * sc, obstacles)
+            per_region = self._mask_occluded(per_region, kp, self._centers0 * sc, obstacles)
         return (self.g(self.counts[s]).float() * per_region).sum(-1)
 
     @property
     def kernel_scale(self) -> float:
         return self.cfg.kernel_scale or self.ctx.kernel_scale
 
-    def occluded(self, kp, points, obstacles, w) -> torch.Tensor:
-        """(N, F, M) bool: the segment keypoint -> surface point is blocked by an obstacle box.
+    def _mask_occluded(self, w, kp, ends, obstacles) -> torch.Tensor:
+        """w (N, F, Q) with the terms whose segment keypoint[n, f] -> ends[n, q] crosses an
+        obstacle box set to zero.
 
-        Tested per copy for the points that still carry energy (w > 0) only.
+        Only terms above `occlusion_skip` of their finger's total are ray-tested: the others
+        change Phi_f by less than Q times that fraction whether blocked or not, and skipping
+        them is most of the saving (a hand far from most regions).
         """
-        n, f, m = w.shape
-        out = torch.zeros(n, f, m, dtype=torch.bool)
-        for i in range(n):
-            live = (w[i] > 0).any(0)
-            if live.any():
-                hit = segment_hits_boxes(
-                    kp[i : i + 1], points[i : i + 1, live], obstacles[i : i + 1]
-                )
-                out[i][:, live] = hit[0]
-        return out
+        live = w > self.cfg.occlusion_skip * w.sum(-1, keepdim=True)
+        ni, fi, qi = torch.nonzero(live, as_tuple=True)
+        if len(ni) == 0:
+            return w
+        # Each end in every box frame once per copy, then one gather per tested term.
+        n, f, q = w.shape
+        b = obstacles.shape[1]
+        o = to_box_frames(kp, obstacles).transpose(1, 2).reshape(n * f, b, 3)
+        e = to_box_frames(ends, obstacles).transpose(1, 2).reshape(n * q, b, 3)
+        hit = slab_hits(
+            o.index_select(0, ni * f + fi),
+            e.index_select(0, ni * q + qi),
+            obstacles[..., 3:6].index_select(0, ni),
+        )
+        w = w.clone()
+        w[ni[hit], fi[hit], qi[hit]] = 0.0
+        return w
 
     @staticmethod
     def to_object_frame(explore: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -24,8 +24,8 @@ class StateHashConfig:
     code_dim: int = 64  # D; the authors' code uses 256 (slower on a CPU, same idea)
     hidden: int = 128  # width of the two hidden layers each side (authors: 512)
     lr: float = 1e-3
-    epochs: int = 2  # passes over the buffer at each update
-    batch_size: int = 256
+    epochs: int = 1  # passes over the buffer at each update
+    batch_size: int = 512
     buffer_size: int = 1024  # most recent states kept for training (the authors' code trains
     #                          on each new num_envs x 16 batch: 1024 states at N = 64)
     code_noise: float = 0.0  # U(-a, a) added to the code before binarising in training

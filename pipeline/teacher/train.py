@@ -425,3 +425,48 @@ def run_teacher(cfg: TeacherConfig) -> dict[str, Any]:
     print(f"  metrics     {d / 'metrics.jsonl'}  (TensorBoard: {d / 'tb'})")
     print(f"  curve       {d / 'learning_curve.png'}")
     return summary
+
+
+def load_teacher(path: Path, task: str | None = None):
+    """(ActorCritic in eval mode, checkpoint metadata) from a teacher checkpoint.
+
+    Refuses, with a message that says why, a checkpoint of another task or one whose
+    observation or action size does not match the task's.
+    """
+    from pipeline.sim.tasks import make_task
+    from pipeline.teacher.ppo import ActorCritic
+
+    tensors, meta = load_checkpoint(path)
+    for key in ("task", "obs_dim", "action_dim", "hidden"):
+        if key not in meta:
+            raise CheckpointError(f"{path} is not a teacher checkpoint (no {key!r} in it)")
+    if task is not None and meta["task"] != task:
+        raise CheckpointError(f"{path} is a {meta['task']!r} teacher, not a {task!r} one")
+    t = make_task(meta["task"])
+    if (meta["obs_dim"], meta["action_dim"]) != (t.privileged_dim, t.action_dim):
+        raise CheckpointError(
+            f"{path} expects {meta['obs_dim']} observation and {meta['action_dim']} action "
+            f"features, but task {meta['task']!r} now has {t.privileged_dim} and "
+            f"{t.action_dim}: the observation layout changed since it was trained; retrain it"
+        )
+    model = ActorCritic(
+        meta["obs_dim"], meta["action_dim"], PPOConfig(hidden=tuple(meta["hidden"]))
+    )
+    load_state(model, tensors, "policy")
+    return model.eval(), meta
+
+
+def latest_teacher(task: str, root: Path = Path("data/teachers")) -> Path:
+    """The newest teacher checkpoint of `task` under `root` (best, else last)."""
+    found = []
+    for run in Path(root).glob(f"{task}/*/seed*"):
+        for name in ("best.safetensors", "last.safetensors"):
+            if (run / name).is_file():
+                found.append(run / name)
+                break
+    if not found:
+        raise CheckpointError(
+            f"no teacher for {task!r} under {root}; train one with `pipeline teacher --task "
+            f"{task}` or pass --teacher PATH"
+        )
+    return max(found, key=lambda p: p.stat().st_mtime)

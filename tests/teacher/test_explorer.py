@@ -10,7 +10,7 @@ from pipeline.teacher.explorer import (
     ContactExplorer,
     ContactExplorerConfig,
     ExploreContext,
-    segment_hits_boxes,
+    segments_hit_boxes,
 )
 from pipeline.teacher.state_hash import StateHash, StateHashConfig
 
@@ -192,16 +192,22 @@ def test_energy_prefers_less_explored_regions():
 
 def test_segment_box_test():
     box = torch.cat([torch.zeros(3), torch.full((3,), 0.5), torch.eye(3).flatten()])
-    boxes = box.expand(1, 1, 15)
-    start = torch.tensor([[[-2.0, 0, 0], [-2.0, 2, 0]]])
-    end = torch.tensor([[[2.0, 0, 0], [-1.0, 0, 0], [2.0, 2, 0]]])
-    hit = segment_hits_boxes(start, end, boxes)[0]
-    assert hit.tolist() == [[True, False, False], [False, False, False]]  # misses pass by
-    # A segment ending on a box face (an object resting on a table) is not blocked.
-    on_face = segment_hits_boxes(
-        torch.tensor([[[0.0, 0, 2]]]), torch.tensor([[[0.0, 0, 0.5]]]), boxes
+    start = torch.tensor([[-2.0, 0, 0], [-2.0, 0, 0], [-2.0, 2, 0], [0.0, 0, 2], [2.0, 2.0, 0]])
+    end = torch.tensor([[2.0, 0, 0], [-1.0, 0, 0], [2.0, 0, 0], [0.0, 0, 0.5], [2.0, -2.0, 0]])
+    hit = segments_hit_boxes(start, end, box.expand(5, 1, 15))
+    # Through; stops short; passes by; ends on a face (an object on a table); parallel to a
+    # slab and outside it.
+    assert hit.tolist() == [True, False, False, False, False]
+    # A rotated box: 45 degrees about z reaches x = 0.707 along the x axis.
+    c, s_ = math.cos(math.pi / 4), math.sin(math.pi / 4)
+    rot = torch.tensor([[c, -s_, 0], [s_, c, 0], [0, 0, 1.0]])
+    turned = torch.cat([torch.zeros(3), torch.full((3,), 0.5), rot.flatten()])
+    seg = segments_hit_boxes(
+        torch.tensor([[0.6, 0, 0.0], [0.75, 0, 0]]),
+        torch.tensor([[0.6, 0, 2.0], [0.75, 0, 2]]),
+        turned.expand(2, 1, 15),
     )
-    assert not on_face.any()
+    assert seg.tolist() == [True, False]
 
 
 def test_counters_are_kept_per_state_cluster():
