@@ -27,8 +27,8 @@ def main() -> None:
     ap.add_argument("--task", default="box_push")
     ap.add_argument("--methods", nargs="+", default=["contact_explorer", "single_state"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    ap.add_argument("--total-steps", type=int, default=1_000_000)
-    ap.add_argument("--num-envs", type=int, default=64)
+    ap.add_argument("--total-steps", type=int, default=3_000_000)
+    ap.add_argument("--num-envs", type=int, default=256)  # Box Push learns far better than at 64
     ap.add_argument("--threads", type=int, default=2, help="physics threads per run")
     ap.add_argument("--out", default="data/benchmarks/teachers")
     args = ap.parse_args()

@@ -95,7 +95,8 @@ def run_collect(cfg: CollectConfig, task: Task | None = None) -> dict[str, Any]:
     )  # fmt: skip
     t = sim.task
     res = sim.reset()
-    spec = DatasetSpec(1024, res.proprio.shape[1], t.privileged_dim, t.action_dim)
+    m0 = sim.models[0]
+    spec = DatasetSpec(1024, res.proprio.shape[1], t.privileged_dim, t.action_dim, m0.nq, m0.nv)
     fps = int(t.cfg.control_hz)
     dt = 1.0 / fps
     writer = EpisodeWriter(
@@ -148,6 +149,8 @@ def run_collect(cfg: CollectConfig, task: Task | None = None) -> dict[str, Any]:
                 b["observation.state"].append(res.proprio[i].numpy())
                 b["observation.privileged"].append(obs[i].numpy())
                 b["action"].append(action[i].numpy())
+                b["sim.qpos"].append(sim.datas[i].qpos.copy())
+                b["sim.qvel"].append(sim.datas[i].qvel.copy())
             res = sim.step(action)
             frames_total += cfg.num_envs
             for i in np.flatnonzero((res.terminated | res.truncated).numpy()):
@@ -191,4 +194,6 @@ def _empty() -> dict[str, list]:
         "observation.state": [],
         "observation.privileged": [],
         "action": [],
+        "sim.qpos": [],
+        "sim.qvel": [],
     }

@@ -2,8 +2,10 @@
 
 Frames hold `observation.point_cloud` (1024, 4) x, y, z, mask from the two fused depth
 cameras, `observation.state` (the robot's joint positions), `observation.privileged` (the
-teacher's state), `action` and `episode_success`. Only LeRobot writes the files
-(`LeRobotDataset.create` / `resume`, `add_frame`, `save_episode`, `finalize`).
+teacher's state), `action`, `episode_success` and, from simulation, `sim.qpos` / `sim.qvel`
+(the full simulator state, so `pipeline deploy --replay` can restart an episode exactly).
+Only LeRobot writes the files (`LeRobotDataset.create` / `resume`, `add_frame`,
+`save_episode`, `finalize`).
 
 Crash safety: episodes are written in batches. A batch is a transaction: before it, the
 dataset's file list and `meta/` are recorded in `collect_state.json`; after `finalize` the
@@ -42,6 +44,8 @@ class DatasetSpec:
     state_dim: int
     privileged_dim: int
     action_dim: int
+    qpos_dim: int = 0  # the simulator's full state, for exact open-loop replay (0: none)
+    qvel_dim: int = 0
 
     def features(self) -> dict[str, dict]:
         def f32(*shape):
@@ -53,7 +57,11 @@ class DatasetSpec:
             "observation.privileged": f32(self.privileged_dim),
             "action": f32(self.action_dim),
             "episode_success": {"dtype": "bool", "shape": (1,), "names": None},
-        }
+        } | (
+            {"sim.qpos": f32(self.qpos_dim), "sim.qvel": f32(self.qvel_dim)}
+            if self.qpos_dim
+            else {}
+        )
 
 
 def _atomic_json(path: Path, data: dict) -> None:
