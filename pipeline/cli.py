@@ -7,6 +7,7 @@ from typing import Annotated
 import tyro
 
 from pipeline.distill.collect import CollectConfig
+from pipeline.distill.train import DistillConfig
 from pipeline.sim.demo import SimDemoConfig
 from pipeline.teacher.train import TeacherConfig
 
@@ -42,10 +43,23 @@ def collect(cfg: Annotated[CollectConfig, tyro.conf.arg(name="")]) -> None:
     run_collect(cfg)
 
 
+def distill(cfg: Annotated[DistillConfig, tyro.conf.arg(name="")]) -> None:
+    """Train the PointNet student on a collected dataset; evaluate it against its teacher."""
+    from pipeline.distill.train import run_distill
+
+    run_distill(cfg)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the console script."""
     tyro.extras.subcommand_cli_from_dict(
-        {"tasks": tasks, "sim-demo": sim_demo, "teacher": teacher, "collect": collect},
+        {
+            "tasks": tasks,
+            "sim-demo": sim_demo,
+            "teacher": teacher,
+            "collect": collect,
+            "distill": distill,
+        },
         description="Sim-to-real pipeline for a LEAP hand on an xArm (ContactExplorer).",
         args=argv,
     )

@@ -45,7 +45,7 @@ class PointNetEncoder(nn.Module):
         super().__init__()
         layers: list[nn.Module] = []
         for a, b in zip((in_dim, *widths[:-1]), widths, strict=True):
-            layers += [nn.Linear(a, b), nn.LayerNorm(b), nn.GELU()]
+            layers += [nn.Linear(a, b), nn.ReLU()]
         self.mlp = nn.Sequential(*layers)
         self.out_dim = widths[-1]
 
@@ -63,7 +63,7 @@ class Student(nn.Module):
         width = cfg.history * (self.encoder.out_dim + cfg.proprio_dim)
         layers: list[nn.Module] = []
         for h in cfg.head:
-            layers += [nn.Linear(width, h), nn.GELU()]
+            layers += [nn.Linear(width, h), nn.ReLU()]
             width = h
         layers.append(nn.Linear(width, cfg.action_dim))
         self.head = nn.Sequential(*layers)

@@ -7,28 +7,10 @@ import pytest
 
 from pipeline.distill.collect import CollectConfig, run_collect
 from pipeline.distill.dataset import STATE_FILE, DatasetError, load_dataset
-from pipeline.sim.tasks.singulation import Singulation, SingulationConfig
 from pipeline.teacher.checkpoint import CheckpointError
 from pipeline.teacher.ppo import PPOConfig
 from pipeline.teacher.train import TeacherConfig, TeacherRun
-
-
-@pytest.fixture(scope="module")
-def teacher(tmp_path_factory):
-    """A (barely trained) singulation teacher checkpoint."""
-    out = tmp_path_factory.mktemp("teachers")
-    cfg = TeacherConfig(
-        task="singulation", num_envs=2, total_steps=32, eval_envs=1, threads=1, out=out,
-        progress=False, ppo=PPOConfig(hidden=(32, 32), epochs=1, minibatches=1),
-    )  # fmt: skip
-    TeacherRun(cfg).run()
-    return cfg.run_dir() / "last.safetensors"
-
-
-def easy(**kw) -> Singulation:
-    """Singulation where every episode succeeds after two steps (no contact needed)."""
-    base = dict(success_threshold=10.0, success_needs_contact=False, success_hold_steps=2)
-    return Singulation(SingulationConfig(**{**base, **kw}))
+from tests.distill.conftest import easy
 
 
 def collect(teacher, out, task, **kw):

@@ -1,0 +1,315 @@
+"""`pipeline distill`: behaviour cloning of the PointNet student on a collected dataset.
+
+Reads the LeRobot dataset with LeRobot's loader (`delta_timestamps` for the two-step history),
+splits train / validation by episode, augments point clouds (jitter, point drop, a small
+rigid perturbation standing in for extrinsic error), trains with an L1 loss on normalised
+actions, and writes under <out> (default data/students/<task>/):
+    student.safetensors   the best student by validation loss (weights, normalisation, config)
+    last.safetensors      the latest epoch with its optimiser (for --resume)
+    metrics.jsonl         per-epoch losses (and the closed-loop evaluation)
+    loss_curve.png        train and validation loss
+Then it evaluates teacher and student closed-loop in simulation (see `evaluate.py`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pipeline.distill.dataset import STATE_FILE, DatasetError, load_dataset
+from pipeline.distill.student import Student, StudentConfig, load_student, save_student
+from pipeline.teacher.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    load_optimizer,
+    load_state,
+    optimizer_tensors,
+    save_checkpoint,
+    state_tensors,
+)
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """Train the point-cloud student by behaviour cloning, then evaluate it closed-loop."""
+
+    dataset: Path | None = None  # LeRobot dataset root; default: the newest under data/datasets
+    out: Path | None = None  # default: data/students/<task>
+    epochs: int = 10
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    val_fraction: float = 0.1  # of the episodes (at least one)
+    max_batches_per_epoch: int = 0  # 0: the whole training split each epoch
+    seed: int = 0
+    jitter: float = 0.002  # m, Gaussian noise on every point
+    drop: float = 0.1  # up to this fraction of points replaced by copies of others
+    rigid_deg: float = 2.0  # random rotation about z (deg) and ...
+    rigid_m: float = 0.01  # ... translation (m) of the whole cloud, per sample
+    eval_episodes: int = 16  # closed-loop episodes for teacher and student (0: skip)
+    eval_envs: int = 8
+    eval_only: bool = False  # evaluate --student (default: the one in --out) without training
+    student: Path | None = None
+    teacher: Path | None = None  # default: the teacher the dataset was collected with
+    resume: bool = False
+    threads: int = 2
+    progress: bool = True
+
+
+def latest_dataset(root: Path = Path("data/datasets")) -> Path:
+    found = [p.parent.parent for p in Path(root).glob("*/meta/info.json")]
+    if not found:
+        raise DatasetError(f"no dataset under {root}; collect one with `pipeline collect`")
+    return max(found, key=lambda p: (p / "meta" / "info.json").stat().st_mtime)
+
+
+def dataset_task(root: Path) -> tuple[str, str | None]:
+    """(task, teacher path) recorded by `pipeline collect`."""
+    state = Path(root) / STATE_FILE
+    if not state.is_file():
+        raise DatasetError(f"{root} was not written by `pipeline collect` (no {STATE_FILE})")
+    s = json.loads(state.read_text())
+    return s["task"], s.get("teacher")
+
+
+def check_features(ds, cfg: StudentConfig) -> None:
+    """Refuse a dataset whose frames do not fit the student, naming the mismatch."""
+    want = {
+        "observation.point_cloud": (cfg.num_points, 4),
+        "observation.state": (cfg.proprio_dim,),
+        "action": (cfg.action_dim,),
+    }
+    feats = ds.meta.features
+    for key, shape in want.items():
+        if key not in feats:
+            raise DatasetError(f"dataset {ds.root} has no {key!r} feature")
+        got = tuple(feats[key]["shape"])
+        if got != shape:
+            raise DatasetError(
+                f"dataset {ds.root}: {key} has shape {got}, the student expects {shape}"
+            )
+
+
+def normalization(ds) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """xyz, proprio and action statistics from the dataset's own stats (mask excluded)."""
+    st = ds.meta.stats
+
+    def ms(key, sl=slice(None)):
+        mean = torch.as_tensor(np.asarray(st[key]["mean"]), dtype=torch.float32).reshape(-1)[sl]
+        std = torch.as_tensor(np.asarray(st[key]["std"]), dtype=torch.float32).reshape(-1)[sl]
+        return mean, std
+
+    return {
+        "xyz": ms("observation.point_cloud", slice(0, 3)),
+        "proprio": ms("observation.state"),
+        "action": ms("action"),
+    }
+
+
+def augment(points: torch.Tensor, cfg: DistillConfig, gen: torch.Generator) -> torch.Tensor:
+    """(B, H, P, 4) -> augmented copy; the same rigid motion for all frames of a sample."""
+    b, h, p, _ = points.shape
+    out = points.clone()
+    xyz = out[..., :3]
+    # Small rigid perturbation about the cloud's centre: extrinsic calibration error.
+    ang = (torch.rand(b, generator=gen) * 2 - 1) * math.radians(cfg.rigid_deg)
+    c, s = torch.cos(ang), torch.sin(ang)
+    rot = torch.zeros(b, 3, 3)
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1
+    shift = (torch.rand(b, 1, 1, 3, generator=gen) * 2 - 1) * cfg.rigid_m
+    centre = xyz.mean(dim=(1, 2), keepdim=True)
+    xyz = torch.einsum("bij,bhpj->bhpi", rot, xyz - centre) + centre + shift
+    xyz = xyz + torch.randn(xyz.shape, generator=gen) * cfg.jitter
+    out[..., :3] = xyz
+    # Point drop: a random fraction of points becomes copies of random kept points.
+    if cfg.drop > 0:
+        frac = torch.rand(b, 1, 1, generator=gen) * cfg.drop
+        dropped = torch.rand(b, h, p, generator=gen) < frac
+        src = torch.randint(0, p, (b, h, p), generator=gen)
+        copies = out.gather(2, src[..., None].expand(b, h, p, 4))
+        out = torch.where(dropped[..., None], copies, out)
+    return out
+
+
+def _batches(ds, indices: np.ndarray, batch_size: int):
+    """Stacked (points (B, H, P, 4), proprio (B, H, J), action (B, A)) from LeRobot items."""
+    for i in range(0, len(indices), batch_size):
+        items = [ds[int(j)] for j in indices[i : i + batch_size]]
+        yield (
+            torch.stack([it["observation.point_cloud"] for it in items]).float(),
+            torch.stack([it["observation.state"] for it in items]).float(),
+            torch.stack([it["action"] for it in items]).float(),
+        )
+
+
+def _plot(records: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ep = [r["epoch"] for r in records if "train_l1" in r]
+    ax.plot(ep, [r["train_l1"] for r in records if "train_l1" in r], "o-", label="train")
+    ax.plot(ep, [r["val_l1"] for r in records if "train_l1" in r], "o-", label="validation")
+    ax.set(xlabel="epoch", ylabel="L1 (normalised actions)", yscale="log", title="student BC")
+    ax.legend()
+    fig.tight_layout()
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def train_student(cfg: DistillConfig) -> dict[str, Any]:
+    """Fit the student; returns the summary (losses, paths)."""
+    root = Path(cfg.dataset) if cfg.dataset is not None else latest_dataset()
+    task, _ = dataset_task(root)
+    out = Path(cfg.out) if cfg.out is not None else Path("data/students") / task
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(max(1, cfg.threads))
+    plain = load_dataset(root)
+    student_cfg = StudentConfig()
+    check_features(plain, student_cfg)
+    n_ep = plain.num_episodes
+    if n_ep < 2:
+        raise DatasetError(f"{root} holds {n_ep} episode(s); train/validation need at least 2")
+    rng = np.random.default_rng(cfg.seed)
+    order = rng.permutation(n_ep)
+    n_val = max(1, round(cfg.val_fraction * n_ep))
+    val_eps, train_eps = sorted(order[:n_val].tolist()), sorted(order[n_val:].tolist())
+    ds = load_dataset(root, history=student_cfg.history)
+    ep_index = np.asarray(plain.hf_dataset["episode_index"]).reshape(-1)
+    train_idx = np.flatnonzero(np.isin(ep_index, train_eps))
+    val_idx = np.flatnonzero(np.isin(ep_index, val_eps))
+    model = Student(student_cfg)
+    model.set_normalization(normalization(plain))
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start_epoch, best, records = 0, math.inf, []
+    last = out / "last.safetensors"
+    if cfg.resume:
+        tensors, meta = load_checkpoint(last)
+        load_state(model, tensors, "student")
+        load_optimizer(opt, tensors, meta["opt"], "opt")
+        start_epoch, best = int(meta["epoch"]), float(meta["best"])
+        records = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+        records = [r for r in records if r.get("epoch", 0) <= start_epoch]
+    elif last.exists():
+        raise FileExistsError(f"{out} already holds a student; pass --resume or another --out")
+    gen = torch.Generator().manual_seed(cfg.seed)
+    steps_per_epoch = math.ceil(len(train_idx) / cfg.batch_size)
+    if cfg.max_batches_per_epoch:
+        steps_per_epoch = min(steps_per_epoch, cfg.max_batches_per_epoch)
+    bar = None
+    if cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.epochs * steps_per_epoch, initial=start_epoch * steps_per_epoch,
+                   unit="batch", dynamic_ncols=True)  # fmt: skip
+    t0, samples = time.perf_counter(), 0
+    try:
+        for epoch in range(start_epoch, cfg.epochs):
+            model.train()
+            perm = rng.permutation(train_idx)[: steps_per_epoch * cfg.batch_size]
+            tl, tn = 0.0, 0
+            for pts, q, act in _batches(ds, perm, cfg.batch_size):
+                target = (act - model.action_mean) / model.action_std
+                loss = (model(augment(pts, cfg, gen), q) - target).abs().mean()
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                tl += float(loss.detach()) * len(act)
+                tn += len(act)
+                samples += len(act)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(
+                        epoch=epoch + 1, train_l1=f"{tl / tn:.4f}", val_l1=f"{best:.4f}"
+                    )
+            model.eval()
+            vl, vn = 0.0, 0
+            with torch.no_grad():
+                for pts, q, act in _batches(ds, val_idx, cfg.batch_size):
+                    target = (act - model.action_mean) / model.action_std
+                    vl += float((model(pts, q) - target).abs().mean()) * len(act)
+                    vn += len(act)
+            rec = {"epoch": epoch + 1, "train_l1": tl / tn, "val_l1": vl / vn}
+            records.append(rec)
+            meta = {"task": task, "dataset": str(root), "epoch": epoch + 1, "val_l1": rec["val_l1"]}
+            if rec["val_l1"] < best:
+                best = rec["val_l1"]
+                save_student(out / "student.safetensors", model, meta)
+            t, om = optimizer_tensors(opt, "opt")
+            save_checkpoint(last, state_tensors(model, "student") | t,
+                            {**meta, "opt": om, "best": best,
+                             "config": vars(student_cfg) | {}})  # fmt: skip
+            (out / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+            if (epoch + 1) % max(1, cfg.epochs // 10) == 0 or epoch + 1 == cfg.epochs:
+                _plot(records, out / "loss_curve.png")
+            if bar is not None:
+                bar.set_postfix(
+                    epoch=epoch + 1, train_l1=f"{rec['train_l1']:.4f}", val_l1=f"{best:.4f}"
+                )
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - t0
+    return {
+        "task": task,
+        "dataset": str(root),
+        "out": str(out),
+        "train_episodes": len(train_eps),
+        "val_episodes": len(val_eps),
+        "best_val_l1": best,
+        "first": records[0] if records else None,
+        "last": records[-1] if records else None,
+        "samples_per_s": samples / max(wall, 1e-9),
+    }
+
+
+def run_distill(cfg: DistillConfig) -> dict[str, Any]:
+    """Train (unless --eval-only), evaluate closed-loop, print the summary and paths."""
+    from pipeline.distill.evaluate import evaluate_closed_loop
+
+    root = Path(cfg.dataset) if cfg.dataset is not None else latest_dataset()
+    task, teacher = dataset_task(root)
+    out = Path(cfg.out) if cfg.out is not None else Path("data/students") / task
+    summary: dict[str, Any] = {"task": task, "dataset": str(root)}
+    if not cfg.eval_only:
+        summary |= train_student(
+            cfg if cfg.dataset else DistillConfig(**{**vars(cfg), "dataset": root})
+        )
+        first, last = summary["first"]["val_l1"], summary["best_val_l1"]
+        print(
+            f"distill {task}: val L1 {first:.4f} -> {last:.4f} (best) over "
+            f"{summary['last']['epoch']} epochs, {summary['samples_per_s']:.0f} samples/s"
+        )
+    student_path = Path(cfg.student) if cfg.student is not None else out / "student.safetensors"
+    if not student_path.is_file():
+        raise CheckpointError(f"no student at {student_path}; train one first (drop --eval-only)")
+    if cfg.eval_episodes > 0:
+        student, _ = load_student(student_path)
+        teacher_path = Path(cfg.teacher) if cfg.teacher is not None else Path(teacher or "")
+        ev = evaluate_closed_loop(
+            task, teacher_path, student, episodes=cfg.eval_episodes, num_envs=cfg.eval_envs,
+            seed=10_000 + cfg.seed, threads=cfg.threads, progress=cfg.progress,
+        )  # fmt: skip
+        summary |= ev
+        ratio = "n/a" if ev["ratio"] is None else f"{100 * ev['ratio']:.0f}%"
+        t_sr, s_sr = 100 * ev["teacher_success"], 100 * ev["student_success"]
+        print(
+            f"closed loop on {ev['episodes']} seeded episodes: teacher {t_sr:.0f}%, "
+            f"student {s_sr:.0f}% (student/teacher {ratio})"
+        )
+        (out / "eval.json").write_text(json.dumps(ev, indent=2))
+    print(f"  student   {student_path}")
+    print(f"  curves    {out / 'loss_curve.png'}  metrics {out / 'metrics.jsonl'}")
+    return summary

@@ -1,0 +1,101 @@
+"""The PointNet student and `pipeline distill`: learning, invariance, checkpoints, bad input."""
+
+import json
+
+import pytest
+import torch
+
+from pipeline.cli import main
+from pipeline.distill.dataset import DatasetError, DatasetSpec, EpisodeWriter, load_dataset
+from pipeline.distill.student import (
+    ObservationHistory,
+    PointNetEncoder,
+    Student,
+    load_student,
+    save_student,
+)
+from pipeline.distill.train import DistillConfig, check_features, train_student
+
+
+def test_encoder_ignores_the_order_of_points():
+    torch.manual_seed(0)
+    enc = PointNetEncoder((16, 32))
+    pts = torch.rand(3, 2, 100, 4)
+    perm = torch.randperm(100)
+    assert torch.allclose(enc(pts), enc(pts[:, :, perm]), atol=1e-6)
+
+
+def test_checkpoint_round_trips_to_identical_actions(tmp_path):
+    torch.manual_seed(0)
+    model = Student()
+    model.set_normalization(
+        {"xyz": (torch.rand(3), torch.rand(3) + 0.5), "proprio": (torch.rand(23), torch.ones(23)),
+         "action": (torch.zeros(22), torch.full((22,), 0.3))}
+    )  # fmt: skip
+    save_student(tmp_path / "s.safetensors", model, {"task": "singulation"})
+    loaded, meta = load_student(tmp_path / "s.safetensors")
+    pts, q = torch.rand(4, 2, 1024, 4), torch.rand(4, 2, 23)
+    assert torch.equal(model.eval().act(pts, q), loaded.act(pts, q))
+    assert meta["task"] == "singulation"
+
+
+def test_wrong_observation_shapes_are_refused():
+    with pytest.raises(ValueError, match="1024"):
+        Student().act(torch.rand(2, 512, 4), torch.rand(2, 23))
+
+
+def test_history_pads_with_the_first_frame():
+    h = ObservationHistory(2)
+    p0, _ = h.push(torch.zeros(5, 4), torch.zeros(3))
+    assert torch.equal(p0[0], p0[1])
+    p1, _ = h.push(torch.ones(5, 4), torch.ones(3))
+    assert p1[0].sum() == 0 and p1[1].sum() == 20
+
+
+def test_overfitting_a_tiny_dataset_cuts_the_loss_tenfold(tiny_dataset, tmp_path):
+    cfg = DistillConfig(
+        dataset=tiny_dataset, out=tmp_path / "s", epochs=40, batch_size=8, lr=3e-3,
+        jitter=0.0, drop=0.0, rigid_deg=0.0, rigid_m=0.0, eval_episodes=0, progress=False,
+        val_fraction=0.25,
+    )  # fmt: skip
+    summary = train_student(cfg)
+    assert summary["last"]["train_l1"] < summary["first"]["train_l1"] / 10
+    for name in ("student.safetensors", "last.safetensors", "loss_curve.png", "metrics.jsonl"):
+        assert (tmp_path / "s" / name).is_file()
+
+
+def test_a_dataset_of_other_shapes_is_refused(tmp_path):
+    spec = DatasetSpec(num_points=256, state_dim=23, privileged_dim=4, action_dim=22)
+    w = EpisodeWriter(tmp_path / "odd", "local/odd", spec, fps=10, task="t", meta={"task": "t"})
+    n = 3
+    w.add_episode(
+        {
+            k: torch.zeros(n, *f["shape"]).numpy().astype(f["dtype"])
+            for k, f in spec.features().items()
+        }
+    )
+    w.flush()
+    with pytest.raises(DatasetError, match=r"observation\.point_cloud has shape"):
+        check_features(load_dataset(tmp_path / "odd"), Student().cfg)
+
+
+def test_cli_distill_runs_end_to_end(tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "student"
+    main(
+        [
+            "distill", "--dataset", str(tiny_dataset), "--out", str(out), "--epochs", "1",
+            "--eval-episodes", "2", "--eval-envs", "2", "--no-progress", "--threads", "1",
+        ]
+    )  # fmt: skip
+    assert (out / "student.safetensors").is_file()
+    ev = json.loads((out / "eval.json").read_text())
+    assert ev["episodes"] == 2 and 0.0 <= ev["student_success"] <= 1.0
+    printed = capsys.readouterr().out
+    assert "closed loop" in printed and str(out / "student.safetensors") in printed
+    # --eval-only reuses the trained student.
+    main(
+        [
+            "distill", "--dataset", str(tiny_dataset), "--out", str(out), "--eval-only",
+            "--eval-episodes", "2", "--eval-envs", "2", "--no-progress", "--threads", "1",
+        ]
+    )  # fmt: skip
