@@ -29,6 +29,16 @@ import numpy as np
 # videos never need it (PyAV is the fallback), so keep the log to real problems.
 logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
 
+
+def _quiet_hf() -> None:
+    """HF datasets prints a progress bar per saved episode; ours already shows progress."""
+    try:
+        import datasets
+
+        datasets.disable_progress_bars()
+    except ImportError:  # pragma: no cover - comes with lerobot
+        pass
+
 STATE_FILE = "collect_state.json"
 
 
@@ -153,6 +163,7 @@ class EpisodeWriter:
             return self.episodes
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+        _quiet_hf()
         self.root.parent.mkdir(parents=True, exist_ok=True)
         exists = (self.root / "meta" / "info.json").exists()
         backup = self.root / ".meta_backup"
