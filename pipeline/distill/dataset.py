@@ -39,6 +39,7 @@ def _quiet_hf() -> None:
     except ImportError:  # pragma: no cover - comes with lerobot
         pass
 
+
 STATE_FILE = "collect_state.json"
 
 

@@ -81,6 +81,7 @@ class BatchedSim:
         seed: int = 0,
         threads: int | None = None,
         domain_randomization: bool | None = None,
+        torch_threads: int = 1,
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -89,6 +90,9 @@ class BatchedSim:
         self.cfg = self.task.cfg
         self.dr = self.cfg.dr.enabled if domain_randomization is None else domain_randomization
         self.threads = max(1, min(threads or 2, n))
+        # The per-step tensors are small: one torch thread runs them faster than two (the
+        # keypoint-surface product: 0.24 ms against 0.77 ms) and leaves the cores to physics.
+        self.torch_threads = torch_threads
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         self._all_ids = list(range(n))
         self._qacc = self.cfg.max_qacc
@@ -295,6 +299,14 @@ class BatchedSim:
         The observations returned for a finished copy are those of its new episode; its reward,
         success and done flags belong to the step that ended the old one.
         """
+        prev = torch.get_num_threads()
+        torch.set_num_threads(self.torch_threads)
+        try:
+            return self._step(action)
+        finally:
+            torch.set_num_threads(prev)
+
+    def _step(self, action: torch.Tensor | np.ndarray) -> StepResult:
         a = torch.as_tensor(action, dtype=torch.float32)
         if a.shape != (self.num_envs, self.task.action_dim):
             raise ValueError(
