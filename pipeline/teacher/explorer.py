@@ -165,14 +165,19 @@ class ContactExplorer(torch.nn.Module):
         self._stats: dict[str, list[torch.Tensor]] = {}
 
     # ----- pieces, each testable on hand-made inputs ------------------------------------------
-    def object_state(self, object_pose: torch.Tensor, goal_pose: torch.Tensor) -> torch.Tensor:
-        """(N, 2*P*3) [current, goal] object point clouds: canonical points moved by each pose."""
+    def object_state(
+        self, object_pose: torch.Tensor, goal_pose: torch.Tensor, object_rot=None
+    ) -> torch.Tensor:
+        """(N, 2*P*3) [current, goal] object point clouds: canonical points moved by each pose
+        (`object_rot` (N, 3, 3), when given, saves converting the current quaternion)."""
         from pipeline.sim.tasks.base import quat_to_mat
 
-        pts = []
-        for pose in (object_pose, goal_pose):
-            rot = quat_to_mat(pose[:, 3:])
-            pts.append(torch.einsum("nij,pj->npi", rot, self.state_local) + pose[:, None, :3])
+        rots = (quat_to_mat(object_pose[:, 3:]) if object_rot is None else object_rot,
+                quat_to_mat(goal_pose[:, 3:]))  # fmt: skip
+        pts = [
+            torch.matmul(rot, self.state_local.T).transpose(1, 2) + pose[:, None, :3]
+            for rot, pose in zip(rots, (object_pose, goal_pose), strict=True)
+        ]
         return torch.cat(pts, dim=1).reshape(object_pose.shape[0], -1)
 
     def clusters(self, object_pose: torch.Tensor, goal_pose: torch.Tensor) -> torch.Tensor:
@@ -307,7 +312,9 @@ class ContactExplorer(torch.nn.Module):
         if self.hash is None:
             s = torch.zeros(explore["object_pose"].shape[0], dtype=torch.long)
         else:
-            state = self.object_state(explore["object_pose"], explore["goal_pose"])
+            state = self.object_state(
+                explore["object_pose"], explore["goal_pose"], explore.get("object_rot")
+            )
             s = self.hash.hash(state)
             if update_counts:
                 self.hash.observe(state)

@@ -86,6 +86,8 @@ class StateHash(nn.Module):
         self.register_buffer("buffer", torch.zeros(cfg.buffer_size, in_dim))
         self.register_buffer("buffer_len", torch.zeros((), dtype=torch.long))
         self.register_buffer("buffer_pos", torch.zeros((), dtype=torch.long))
+        # States observed since the normaliser last took them in (folded in at `update`).
+        self.register_buffer("buffer_new", torch.zeros((), dtype=torch.long))
         self.optimizer = torch.optim.Adam(
             [*self.encoder.parameters(), *self.decoder.parameters()], lr=cfg.lr
         )
@@ -103,14 +105,24 @@ class StateHash(nn.Module):
 
     @torch.no_grad()
     def observe(self, states: torch.Tensor) -> None:
-        """Remember states (B, in_dim) for the next `update` (ring buffer)."""
+        """Remember states (B, in_dim) for the next `update` (ring buffer). The input
+        normaliser takes them in at that update, not per step (cheaper; same statistics)."""
         states = states.detach().float()
-        self.norm.update(states)
         n, size = states.shape[0], self.buffer.shape[0]
         idx = (self.buffer_pos + torch.arange(n)) % size
         self.buffer[idx] = states[-size:] if n > size else states
         self.buffer_pos.copy_((self.buffer_pos + n) % size)
         self.buffer_len.copy_(torch.clamp(self.buffer_len + n, max=size))
+        self.buffer_new.copy_(torch.clamp(self.buffer_new + n, max=size))
+
+    @torch.no_grad()
+    def fold_new_states(self) -> None:
+        """Update the input normaliser with the states observed since the last call."""
+        new, size = int(self.buffer_new), self.buffer.shape[0]
+        if new:
+            idx = (self.buffer_pos - new + torch.arange(new)) % size
+            self.norm.update(self.buffer[idx])
+            self.buffer_new.zero_()
 
     def loss(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Eq. 1: (total, reconstruction, binarisation) on a batch of raw states."""
@@ -126,6 +138,7 @@ class StateHash(nn.Module):
 
     def update(self, generator: torch.Generator | None = None) -> dict[str, float]:
         """Train the autoencoder on the buffered states; returns the mean losses."""
+        self.fold_new_states()
         n = int(self.buffer_len)
         if n < 2:
             return {}
