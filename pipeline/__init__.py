@@ -16,5 +16,8 @@ if "torch" in sys.modules and "OMP_WAIT_POLICY" not in os.environ:
         stacklevel=2,
     )
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# numpy's OpenBLAS pool: our numpy products are small, and its spinning workers were measured
+# slowing the ray-cast cameras by 50-100 ms under load. Torch keeps its own thread setting.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 __version__ = "0.1.0"
