@@ -172,33 +172,38 @@ class RNDDist(_PredictionBonus):
         return bonus, {"rnd_bonus": bonus}
 
 
-def _ce(**overrides) -> Callable[[ExploreContext, int], nn.Module]:
-    def make(ctx: ExploreContext, seed: int) -> nn.Module:
-        return ContactExplorer(ctx, replace(ContactExplorerConfig(), **overrides), seed=seed)
+def _ce(**overrides) -> Callable[..., nn.Module]:
+    """A ContactExplorer variant: the user's settings with the variant's overrides on top."""
+
+    def make(ctx: ExploreContext, seed: int, cfg: ContactExplorerConfig | None = None):
+        return ContactExplorer(ctx, replace(cfg or ContactExplorerConfig(), **overrides), seed=seed)
 
     return make
 
 
-# --method name -> factory(context, seed). One registry: tests and the CLI iterate over it.
-METHODS: dict[str, Callable[[ExploreContext, int], nn.Module]] = {
+# --method name -> factory(context, seed, ContactExplorerConfig | None). One registry: tests
+# and the CLI iterate over it. The ContactExplorer settings only concern its variants.
+METHODS: dict[str, Callable[..., nn.Module]] = {
     "contact_explorer": _ce(),
-    "tr": lambda ctx, seed: NoBonus(),
-    "lhcc": lambda ctx, seed: LHCC(ctx, seed=seed),
-    "hac": lambda ctx, seed: HaC(ctx, seed=seed),
-    "rnd_dist": lambda ctx, seed: RNDDist(ctx, seed=seed),
+    "tr": lambda ctx, seed, cfg=None: NoBonus(),
+    "lhcc": lambda ctx, seed, cfg=None: LHCC(ctx, seed=seed),
+    "hac": lambda ctx, seed, cfg=None: HaC(ctx, seed=seed),
+    "rnd_dist": lambda ctx, seed, cfg=None: RNDDist(ctx, seed=seed),
     "energy_only": _ce(use_contact=False),
     "contact_only": _ce(use_energy=False),
     "single_state": _ce(state_conditioned=False),
 }
 
 
-def make_bonus(method: str, ctx: ExploreContext, seed: int = 0) -> nn.Module:
+def make_bonus(
+    method: str, ctx: ExploreContext, seed: int = 0, explorer: ContactExplorerConfig | None = None
+) -> nn.Module:
     """The bonus for `--method`, or a ValueError listing the known ones."""
     try:
         factory = METHODS[method]
     except KeyError:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}") from None
-    return factory(ctx, seed)
+    return factory(ctx, seed, explorer)
 
 
 def explore_context(sim) -> ExploreContext:

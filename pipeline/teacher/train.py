@@ -33,6 +33,7 @@ from pipeline.teacher.checkpoint import (
     save_checkpoint,
     state_tensors,
 )
+from pipeline.teacher.explorer import ContactExplorerConfig
 from pipeline.teacher.ppo import PPO, PPOConfig
 
 
@@ -59,6 +60,8 @@ class TeacherConfig:
     bonus_weight: float = 1.0  # reward = task reward + weight * bonus
     progress: bool = True  # progress bar
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    # ContactExplorer settings (its variants too); paper values by default.
+    explorer: ContactExplorerConfig = field(default_factory=ContactExplorerConfig)
 
     def run_dir(self) -> Path:
         return Path(self.out) / self.task / self.method / f"seed{self.seed}"
@@ -208,7 +211,9 @@ class TeacherRun:
         self.ppo = PPO(
             self.sim.task.privileged_dim, self.sim.task.action_dim, cfg.num_envs, cfg.ppo
         )
-        self.bonus = make_bonus(cfg.method, explore_context(self.sim), seed=cfg.seed)
+        self.bonus = make_bonus(
+            cfg.method, explore_context(self.sim), seed=cfg.seed, explorer=cfg.explorer
+        )
         self.step = 0
         self.iteration = 0
         self.evals: list[tuple[int, float]] = []

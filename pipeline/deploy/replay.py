@@ -1,0 +1,180 @@
+"""Open-loop replay of a recorded episode: its actions, sent in real time from its first state.
+
+A collected frame k holds the state *before* action k (`sim.qpos`, `sim.qvel`) and action k.
+Replay therefore puts the rig in frame 0's state, sends actions 0 .. T-2 at the loop's rate and
+compares the object's pose at control step T-1 with frame T-1's: a check that the real-time
+rig, the deploy action path and the safety layer reproduce what training simulated.
+
+What the dataset does not store is recovered where it can be: the goal and singulation's fixed
+books (MuJoCo mocap bodies) from frame 0's privileged observation. Domain-randomised physics
+(collection randomises friction, masses, sizes and gains per episode) is not recorded at all,
+so replays of collected episodes diverge by as much as those parameters matter.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pipeline.deploy.loop import ActionSource
+from pipeline.deploy.robot import ACTION_DIM, SimRig
+from pipeline.sim.tasks import Task
+
+
+@dataclass(frozen=True, eq=False)
+class RecordedEpisode:
+    """One episode's actions and simulator states, frame k = (state before action k, action k)."""
+
+    actions: np.ndarray  # (T, 22) in [-1, 1]
+    qpos: np.ndarray  # (T, nq) MuJoCo positions
+    qvel: np.ndarray  # (T, nv) MuJoCo velocities
+    privileged: np.ndarray | None = None  # (T, P) teacher observation, for goal and clutter
+    index: int = 0  # episode index in its dataset
+    source: str = ""  # the dataset it came from
+
+    def __post_init__(self) -> None:
+        T = len(self.actions)
+        if T < 2:
+            raise ValueError(f"an episode to replay needs at least 2 frames, got {T}")
+        if self.actions.shape != (T, ACTION_DIM):
+            raise ValueError(f"actions must be (T, {ACTION_DIM}), got {self.actions.shape}")
+        if self.qpos.ndim != 2 or self.qvel.ndim != 2 or len(self.qpos) != T or len(self.qvel) != T:
+            raise ValueError(
+                f"qpos {self.qpos.shape} and qvel {self.qvel.shape} need one row per action ({T})"
+            )
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+def load_episode(root: Path, index: int = 0) -> RecordedEpisode:
+    """Episode `index` of the LeRobot dataset at `root` (written by `pipeline collect`)."""
+    from pipeline.distill.dataset import DatasetError, load_dataset
+
+    ds = load_dataset(Path(root))
+    hf = ds.hf_dataset.with_format("numpy")
+    missing = [k for k in ("action", "sim.qpos", "sim.qvel") if k not in hf.column_names]
+    if missing:
+        raise DatasetError(
+            f"{root} has no {', '.join(missing)}: only datasets written with the simulator "
+            "state (pipeline collect) can be replayed"
+        )
+    episodes = np.asarray(hf["episode_index"])
+    rows = np.flatnonzero(episodes == index)
+    if len(rows) == 0:
+        raise DatasetError(
+            f"{root} has no episode {index} (it has {ds.num_episodes}: 0 .. {ds.num_episodes - 1})"
+        )
+    sub = hf.select(rows.tolist())
+    order = np.argsort(np.asarray(sub["frame_index"]))
+    priv = (
+        np.asarray(sub["observation.privileged"])[order]
+        if "observation.privileged" in sub.column_names
+        else None
+    )
+
+    def col(name: str) -> np.ndarray:
+        return np.asarray(sub[name], dtype=np.float64)[order]
+
+    return RecordedEpisode(
+        actions=col("action"),
+        qpos=col("sim.qpos"),
+        qvel=col("sim.qvel"),
+        privileged=None if priv is None else np.asarray(priv, dtype=np.float64),
+        index=index,
+        source=str(root),
+    )
+
+
+def privileged_part(task: Task, privileged: np.ndarray, name: str) -> np.ndarray | None:
+    """The named part of a (P,) privileged observation (task.privileged_layout), or None."""
+    layout = task.privileged_layout()
+    if name not in layout or privileged.shape[-1] != sum(layout.values()):
+        return None
+    start = 0
+    for key, width in layout.items():
+        if key == name:
+            return privileged[start : start + width]
+        start += width
+    return None
+
+
+def start_scene(task: Task, model: Any, episode: RecordedEpisode) -> dict[str, np.ndarray | None]:
+    """Goal (7,) and mocap positions (nmocap, 3) of the episode's start, where recoverable."""
+    goal = mocap = None
+    if episode.privileged is not None:
+        p0 = episode.privileged[0]
+        g = privileged_part(task, p0, "goal_pos")
+        if g is not None:
+            goal = np.array([*g, 1.0, 0.0, 0.0, 0.0])
+        others = privileged_part(task, p0, "non_target_pos")
+        # The fixed clutter of the scenes is its mocap bodies, in the order they were added.
+        if others is not None and others.size and others.size == 3 * model.nmocap:
+            mocap = others.reshape(model.nmocap, 3)
+    return {"goal": goal, "mocap_pos": mocap}
+
+
+class ReplaySource(ActionSource):
+    """Sends a recorded episode's actions 0 .. T-2, then reports that it has finished."""
+
+    name = "replay"
+
+    def __init__(self, episode: RecordedEpisode):
+        self.episode = episode
+
+    def act(self, step: int, points: torch.Tensor, proprio: torch.Tensor) -> np.ndarray | None:
+        if step >= len(self.episode) - 1:
+            return None
+        return self.episode.actions[step]
+
+
+def prepare_rig(rig: SimRig, episode: RecordedEpisode) -> None:
+    """Put the rig in the episode's first state, frozen until the first action arrives."""
+    scene = start_scene(rig.task, rig.model, episode)
+    rig.reset_to(episode.qpos[0], episode.qvel[0], scene["goal"], scene["mocap_pos"], freeze=True)
+
+
+def pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """(position error m, rotation angle deg) between two (7,) poses (xyz + wxyz quaternion)."""
+    pos = float(np.linalg.norm(a[:3] - b[:3]))
+    qa = a[3:] / np.linalg.norm(a[3:])
+    qb = b[3:] / np.linalg.norm(b[3:])
+    dot = min(1.0, abs(float(qa @ qb)))
+    return pos, math.degrees(2.0 * math.acos(dot))
+
+
+def replay_report(rig: SimRig, episode: RecordedEpisode, wait_s: float = 0.5) -> dict[str, Any]:
+    """How far the rig's object ended (and strayed) from the recording, per control step."""
+    final = len(episode) - 1
+    deadline = time.monotonic() + wait_s
+    while len(rig.monitor.object_poses) <= final and time.monotonic() < deadline:
+        rig.advance()
+        time.sleep(0.005)
+    poses = list(rig.monitor.object_poses)
+    a = rig.task.target_qpos
+    errors = [
+        pose_error(poses[k], episode.qpos[k, a : a + 7]) for k in range(min(len(poses), final + 1))
+    ]
+    if len(poses) <= final:
+        raise RuntimeError(
+            f"the rig reached control step {len(poses) - 1} of {final}: the replay stopped early"
+        )
+    pos, ang = errors[final]
+    return {
+        "episode": episode.index,
+        "dataset": episode.source,
+        "steps": final,
+        "final_position_error_m": pos,
+        "final_angle_error_deg": ang,
+        "max_position_error_m": max(e[0] for e in errors),
+        "max_angle_error_deg": max(e[1] for e in errors),
+        "object_moved_m": float(
+            np.linalg.norm(episode.qpos[final, a : a + 3] - episode.qpos[0, a : a + 3])
+        ),
+    }

@@ -1,0 +1,235 @@
+"""`pipeline deploy`: the student (or a recorded episode) at 10 Hz on the simulated or real rig.
+
+    python -m pipeline.deploy.run --dry-run                    # newest student, simulated rig
+    python -m pipeline.deploy.run --dry-run --replay data/datasets/singulation --episode 3
+
+Writes under data/deploy/<timestamp>/: `bag/` (ROS 2 bag of everything the loop saw and sent)
+and `timing.json` (tick period, latency, overruns, holds, the episode's outcome).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline.deploy.hardware import HardwareConfig, HardwareRig
+from pipeline.deploy.loop import (
+    ActionSource,
+    ControlLoop,
+    LoopConfig,
+    PolicySource,
+    handle_signals,
+)
+from pipeline.deploy.recorder import BagRecorder, format_timing, timing_stats, write_json
+from pipeline.deploy.replay import ReplaySource, load_episode, prepare_rig, replay_report
+from pipeline.deploy.robot import ACTION_DIM, JOINT_DIM, SimRig, SimRigConfig
+from pipeline.deploy.safety import SafetyConfig
+from pipeline.distill.student import ObservationHistory, Student, latest_student, load_student
+from pipeline.perception.masks import SimMask, target_geom_ids
+from pipeline.perception.pointcloud import PointCloudBuilder
+from pipeline.sim.tasks import DEFAULT_TASK, Task, get_task_class, make_task
+from pipeline.sim.tasks.hand_arm import HandArmTask
+from pipeline.teacher.checkpoint import CheckpointError
+
+
+@dataclass(frozen=True)
+class DeployConfig:
+    """Run the 10 Hz control loop against the simulated rig (--dry-run) or the real one."""
+
+    dry_run: bool = False  # the simulated rig; required unless --hardware names the devices
+    hardware: Path | None = None  # YAML of the real devices (see pipeline/deploy/hardware.py)
+    task: str = DEFAULT_TASK
+    student: Path | None = None  # checkpoint; default: the newest student of --task
+    students_root: Path = Path("data/students")
+    replay: Path | None = None  # a LeRobot dataset: send its episode's actions, not the student's
+    episode: int = 0  # which episode of --replay
+    duration_s: float | None = None  # s to run; default: one episode of the task
+    max_steps: int | None = None  # ticks to run; default: the task's episode length
+    max_sensor_age_s: float = 0.15  # an older newest sample makes the loop hold the robot
+    stop_on_success: bool = True  # end when the simulated task reports success
+    out: Path | None = None  # default: data/deploy/<timestamp>
+    record: bool = True  # write the ROS 2 bag
+    record_frames: bool = False  # also the depth frames used (about 1.5 MB/s)
+    sim: SimRigConfig = field(default_factory=SimRigConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+
+    def __post_init__(self) -> None:
+        if not self.dry_run and self.hardware is None:
+            raise ValueError(
+                "no robot to run on: pass --dry-run for the simulated rig, or --hardware FILE "
+                "naming the xArm, LEAP hand and RealSense devices"
+            )
+        if self.dry_run and self.hardware is not None:
+            raise ValueError("--dry-run and --hardware exclude each other: pick one")
+        if self.replay is not None and not self.dry_run:
+            raise ValueError(
+                "--replay restarts an episode from its recorded simulator state: it needs --dry-run"
+            )
+        if self.duration_s is not None and not self.duration_s > 0:
+            raise ValueError(f"--duration-s must be > 0, got {self.duration_s}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"--max-steps must be >= 1, got {self.max_steps}")
+        if not self.max_sensor_age_s > 0:
+            raise ValueError(f"--max-sensor-age-s must be > 0, got {self.max_sensor_age_s}")
+        if self.episode < 0:
+            raise ValueError(f"--episode must be >= 0, got {self.episode}")
+
+    def out_dir(self) -> Path:
+        """The run's folder (a fresh timestamped one by default)."""
+        if self.out is not None:
+            return Path(self.out)
+        root = Path("data/deploy") / time.strftime("%Y%m%d-%H%M%S")
+        path, k = root, 1
+        while path.exists():
+            path, k = root.with_name(f"{root.name}-{k}"), k + 1
+        return path
+
+
+def _student_source(cfg: DeployConfig, task: Task) -> tuple[PolicySource, Path, int]:
+    path = (
+        Path(cfg.student)
+        if cfg.student is not None
+        else latest_student(task.name, cfg.students_root)
+    )
+    student, meta = load_student(path)
+    if meta.get("task", task.name) != task.name:
+        raise CheckpointError(
+            f"{path} is a student for {meta['task']!r}, not {task.name!r}; pass --task "
+            f"{meta['task']} or another --student"
+        )
+    c = student.cfg
+    if c.proprio_dim != JOINT_DIM or c.action_dim != ACTION_DIM:
+        raise CheckpointError(
+            f"{path} maps {c.proprio_dim} joints to {c.action_dim} actions; the xArm + LEAP rig "
+            f"needs {JOINT_DIM} -> {ACTION_DIM}"
+        )
+    return PolicySource(student), path, c.history
+
+
+def run_deploy(
+    cfg: DeployConfig, task: Task | None = None, student: Student | None = None
+) -> dict[str, Any]:
+    """Run the loop; prints a one-line summary and the output paths, returns the summary.
+
+    `task` overrides --task with a configured Task (tests use this); `student` overrides
+    --student with a model in memory.
+    """
+    # Phase: task and action source.
+    if task is None:
+        get_task_class(cfg.task)
+        task = make_task(cfg.task)
+    if not isinstance(task, HandArmTask):
+        raise ValueError(
+            f"deploy drives the xArm + LEAP hand; task {task.name!r} has no such robot"
+        )
+    source: ActionSource
+    episode = None
+    student_path: Path | None = None
+    history = 2
+    if cfg.replay is not None:
+        episode = load_episode(cfg.replay, cfg.episode)
+        source = ReplaySource(episode)
+    elif student is not None:
+        source, history = PolicySource(student), student.cfg.history
+    else:
+        source, student_path, history = _student_source(cfg, task)
+    episode_ticks = len(episode) if episode is not None else task.cfg.episode_steps
+    max_steps = cfg.max_steps
+    if max_steps is None and cfg.duration_s is None:
+        max_steps = episode_ticks
+    loop_cfg = LoopConfig(
+        rate_hz=task.cfg.control_hz,
+        max_sensor_age_s=cfg.max_sensor_age_s,
+        max_steps=max_steps,
+        duration_s=cfg.duration_s,
+        stop_on_success=cfg.stop_on_success and episode is None,
+    )
+    out = cfg.out_dir()
+    out.mkdir(parents=True, exist_ok=True)
+
+    # Phase: the rig, the loop, the run.
+    if cfg.dry_run:
+        rig: SimRig | HardwareRig = SimRig(task, cfg.sim, cfg.safety)
+    else:
+        assert cfg.hardware is not None
+        rig = HardwareRig(HardwareConfig.from_yaml(cfg.hardware), task, cfg.safety)
+    bag = out / "bag"
+    with rig:
+        if episode is not None:
+            assert isinstance(rig, SimRig)
+            prepare_rig(rig, episode)
+        mask = SimMask(target_geom_ids(rig.model)) if isinstance(rig, SimRig) else rig.mask
+        recorder = (
+            BagRecorder(
+                bag, rig.robot.joint_names, [c.calibration for c in rig.cameras], cfg.record_frames
+            )
+            if cfg.record
+            else None
+        )
+        loop = ControlLoop(
+            loop_cfg,
+            rig.robot,
+            rig.cameras,
+            source,
+            PointCloudBuilder(rig.calibration),
+            mask,
+            ObservationHistory(history),
+            recorder,
+            status=rig.outcome if isinstance(rig, SimRig) else None,
+        )
+        with handle_signals(loop):
+            result = loop.run()
+        replay = (
+            replay_report(rig, episode) if episode is not None and isinstance(rig, SimRig) else None
+        )
+
+    # Phase: report.
+    stats = timing_stats(result.records, loop_cfg.rate_hz)
+    outcome = None if result.outcome is None else asdict(result.outcome)
+    summary: dict[str, Any] = {
+        "task": task.name,
+        "mode": ("replay" if episode is not None else "student")
+        + (" dry run" if cfg.dry_run else ""),
+        "student": None if student_path is None else str(student_path),
+        "stop_reason": result.stop_reason,
+        "outcome": outcome,
+        "timing": stats,
+        "replay": replay,
+        "sensor_errors": result.sensor_errors,
+        "holds": [{"tick": r.index, "reason": r.hold_reason} for r in result.holds][:100],
+        "bag": str(bag) if cfg.record else None,
+        "bag_messages": dict(recorder.counts) if recorder is not None else {},
+        "clock_offset_s": recorder.clock_offset_s if recorder is not None else None,
+    }
+    timing_path = write_json(out / "timing.json", summary)
+    summary["timing_json"] = str(timing_path)
+    success = "n/a" if outcome is None else ("yes" if outcome["success"] else "no")
+    print(
+        f"deploy {task.name} {summary['mode']}: {stats['ticks']} ticks, {stats['sent']} sent in "
+        f"{stats['span_s']:.1f} s, success {success} ({result.stop_reason}); {format_timing(stats)}"
+    )
+    if replay is not None:
+        mm = {k: replay[k] * 1e3 for k in ("final_position_error_m", "max_position_error_m")}
+        print(
+            f"  replay   episode {replay['episode']}: final object pose off by "
+            f"{mm['final_position_error_m']:.2f} mm / {replay['final_angle_error_deg']:.2f} deg "
+            f"after {replay['steps']} steps (max {mm['max_position_error_m']:.2f} mm; object "
+            f"moved {replay['object_moved_m'] * 1e3:.1f} mm)"
+        )
+    if cfg.record:
+        print(f"  bag      {bag}")
+    print(f"  timing   {timing_path}")
+    return summary
+
+
+def main(argv: list[str] | None = None) -> None:
+    """`python -m pipeline.deploy.run` until the CLI has a deploy subcommand."""
+    import tyro
+
+    run_deploy(tyro.cli(DeployConfig, args=argv))
+
+
+if __name__ == "__main__":
+    main()
