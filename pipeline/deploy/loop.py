@@ -22,11 +22,14 @@ from __future__ import annotations
 import bisect
 import contextlib
 import math
+import os
 import signal
 import sys
 import threading
 import time
+import warnings
 from abc import ABC, abstractmethod
+from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -275,8 +278,36 @@ class PolicySource(ActionSource):
 
 
 @dataclass(frozen=True)
+class LoopTuning:
+    """How the loop uses the machine; the defaults were measured on the 2-core dev machine."""
+
+    spin_s: float = 0.0015  # s busy-waited before each deadline (absorbs sleep jitter)
+    poll_hz: float = 200.0  # how often the poller looks for new samples
+    # s before a deadline in which a new frame starts building its cloud ahead of the tick
+    # (a bit more than one 33 ms camera period); 0 builds every cloud in the tick.
+    prebuild_window_s: float = 0.045
+    prebuild_guard_s: float = 0.004  # s a build ahead must end before the tick wakes
+    buffer_size: int = 16  # samples kept per sensor (0.5 s of a 30 Hz camera)
+    # s: Python hands the GIL to a waiting thread after this long; the default 5 ms let a
+    # camera thread's numpy work delay a tick's wake-up by up to 5 ms.
+    switch_interval_s: float = 0.0005
+    torch_threads: int = 1  # one intra-op thread: spinning OpenMP workers steal the 2 cores
+    # SCHED_FIFO priority (1-99) for the tick thread, None: normal scheduling. Needs root or
+    # CAP_SYS_NICE; without them the loop warns and runs normally.
+    realtime_priority: int | None = None
+
+    def __post_init__(self) -> None:
+        if not self.switch_interval_s > 0 or self.torch_threads < 1:
+            raise ValueError("switch_interval_s must be > 0 and torch_threads >= 1")
+        if not self.poll_hz > 0 or self.buffer_size < 1:
+            raise ValueError("poll_hz must be > 0 and buffer_size >= 1")
+        if self.prebuild_window_s < 0 or self.prebuild_guard_s < 0 or self.spin_s < 0:
+            raise ValueError("spin_s, prebuild_window_s and prebuild_guard_s must be >= 0")
+
+
+@dataclass(frozen=True)
 class LoopConfig:
-    """Timing and safety settings of the control loop."""
+    """What the control loop runs for and when it holds."""
 
     rate_hz: float = 10.0  # the student was trained at the task's 10 Hz control rate
     # s: a sensor whose newest sample before the tick is older makes the tick hold. Camera
@@ -287,16 +318,7 @@ class LoopConfig:
     stop_on_success: bool = True  # end the run when the rig reports the task's success
     abort_after_hold_s: float = 2.0  # s of uninterrupted holding before the run is aborted
     warmup_timeout_s: float = 10.0  # s to wait for every sensor's first sample
-    spin_s: float = 0.0015  # s busy-waited before each deadline (absorbs sleep jitter)
-    poll_hz: float = 200.0  # how often the poller looks for new samples
-    # s before a deadline in which a new frame triggers building its cloud ahead of the tick
-    # (a bit more than one 33 ms camera period; 0 builds every cloud in the tick).
-    prebuild_window_s: float = 0.045
-    buffer_size: int = 16  # samples kept per sensor (0.5 s of a 30 Hz camera)
-    # s: Python hands the GIL to a waiting thread after this long; the default 5 ms let a
-    # camera thread's numpy work delay a tick's wake-up by up to 5 ms.
-    switch_interval_s: float = 0.0005
-    torch_threads: int = 1  # one intra-op thread: spinning OpenMP workers steal the 2 cores
+    tuning: LoopTuning = field(default_factory=LoopTuning)
 
     def __post_init__(self) -> None:
         if not self.rate_hz > 0:
@@ -307,8 +329,8 @@ class LoopConfig:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.duration_s is not None and not self.duration_s > 0:
             raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
-        if not self.switch_interval_s > 0 or self.torch_threads < 1:
-            raise ValueError("switch_interval_s must be > 0 and torch_threads >= 1")
+        if not self.tuning.spin_s < self.period:
+            raise ValueError(f"spin_s must be shorter than the {self.period} s period")
 
     @property
     def period(self) -> float:
@@ -409,7 +431,11 @@ class CloudPrebuilder:
     deadline, this thread builds the cloud of the newest frame set at once, and the tick,
     looking it up by the frames' stamps, only has to infer. A set not built ahead (a frame that
     arrived in the last milliseconds) is built by the tick itself: the cloud is the same either
-    way, only the latency differs. Holds the GIL while it builds (Open3D), but before the tick.
+    way, only the latency differs.
+
+    Open3D holds the GIL for milliseconds per call, so a build running when the tick wakes
+    would delay the tick: a build only starts if the slowest of the recent ones would still
+    end `guard_s` before the deadline.
     """
 
     def __init__(
@@ -419,11 +445,14 @@ class CloudPrebuilder:
         buffers: Sequence[SensorBuffer[Frame]],
         window_s: float,
         next_deadline: Callable[[], float | None],
+        guard_s: float = 0.004,
     ):
         self.builder, self.mask = builder, mask
         self.buffers = list(buffers)
         self.window_s = window_s
+        self.guard_s = guard_s
         self.next_deadline = next_deadline
+        self._durations: deque[float] = deque([0.015], maxlen=20)  # s, recent build times
         self.hits = self.misses = self.prebuilt = 0
         self._cache: dict[tuple[float, ...], BuiltCloud | Exception] = {}
         self._building: tuple[float, ...] | None = None
@@ -461,8 +490,11 @@ class CloudPrebuilder:
                 continue
             self._wake.clear()
             deadline = self.next_deadline()
-            if deadline is None or deadline - time.monotonic() > self.window_s:
+            now = time.monotonic()
+            if deadline is None or deadline - now > self.window_s:
                 continue
+            if now + max(self._durations) > deadline - self.guard_s:
+                continue  # would still hold the GIL when the tick wakes: the tick builds it
             samples = [b.latest() for b in self.buffers]
             if any(s is None for s in samples):
                 continue
@@ -473,10 +505,12 @@ class CloudPrebuilder:
                     continue
                 self._building = key
             result: BuiltCloud | Exception
+            t = time.monotonic()
             try:
                 result = self.build(frames)
             except EmptyPointCloudError as e:
                 result = e  # the tick holds with this reason
+            self._durations.append(time.monotonic() - t)
             with self._cond:
                 self._cache[key] = result
                 while len(self._cache) > 8:
@@ -533,22 +567,23 @@ class ControlLoop:
         self.status = status
         self.stop_event = threading.Event()
         self.stop_reason: str | None = None
-        self.joints: SensorBuffer[JointState] = SensorBuffer("joints", cfg.buffer_size)
+        self.joints: SensorBuffer[JointState] = SensorBuffer("joints", cfg.tuning.buffer_size)
         self.frames: dict[str, SensorBuffer[Frame]] = {
-            c.name: SensorBuffer(c.name, cfg.buffer_size) for c in self.cameras
+            c.name: SensorBuffer(c.name, cfg.tuning.buffer_size) for c in self.cameras
         }
         self._sched: TickScheduler | None = None
         self.prebuilder = CloudPrebuilder(
             builder,
             mask,
             list(self.frames.values()),
-            cfg.prebuild_window_s,
+            cfg.tuning.prebuild_window_s,
             lambda: None if self._sched is None else self._sched.next_deadline,
+            cfg.tuning.prebuild_guard_s,
         )
         self.poller = SensorPoller(
             [(self.joints, joint_source(robot))]
             + [(self.frames[c.name], camera_source(c)) for c in self.cameras],
-            cfg.poll_hz,
+            cfg.tuning.poll_hz,
             on_new=self.prebuilder.notify,
         )
 
@@ -564,13 +599,13 @@ class ControlLoop:
         cfg = self.cfg
         records: list[TickRecord] = []
         try:
-            with realtime_settings(cfg.switch_interval_s, cfg.torch_threads):
+            with realtime_settings(cfg.tuning):
                 self.poller.start()
                 self.prebuilder.start()
                 self._warm_up()
                 self.history.reset()
                 self.source.reset()
-                sched = self._sched = TickScheduler(cfg.rate_hz, cfg.spin_s, self.stop_event)
+                sched = self._sched = TickScheduler(cfg.rate_hz, cfg.tuning.spin_s, self.stop_event)
                 sched.start()
                 end = None if cfg.duration_s is None else sched.deadline(0) + cfg.duration_s
                 step = 0  # actions sent so far (the source's index)
@@ -721,16 +756,31 @@ class ControlLoop:
 
 
 @contextlib.contextmanager
-def realtime_settings(switch_interval_s: float, torch_threads: int) -> Iterator[None]:
-    """Shorter GIL hand-offs and single-threaded torch for the loop's duration."""
+def realtime_settings(tuning: LoopTuning) -> Iterator[None]:
+    """Shorter GIL hand-offs, single-threaded torch and (optionally) SCHED_FIFO for the
+    calling thread, for the loop's duration."""
     interval, threads = sys.getswitchinterval(), torch.get_num_threads()
-    sys.setswitchinterval(switch_interval_s)
-    torch.set_num_threads(torch_threads)
+    sys.setswitchinterval(tuning.switch_interval_s)
+    torch.set_num_threads(tuning.torch_threads)
+    policy = None
+    if tuning.realtime_priority is not None:
+        try:
+            policy = (os.sched_getscheduler(0), os.sched_getparam(0))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(tuning.realtime_priority))
+        except (AttributeError, OSError) as e:
+            policy = None
+            warnings.warn(
+                f"cannot give the control tick SCHED_FIFO priority {tuning.realtime_priority} "
+                f"({e}); running with normal scheduling (needs root or CAP_SYS_NICE)",
+                stacklevel=3,
+            )
     try:
         yield
     finally:
         sys.setswitchinterval(interval)
         torch.set_num_threads(threads)
+        if policy is not None:
+            os.sched_setscheduler(0, policy[0], policy[1])
 
 
 @contextlib.contextmanager

@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import heapq
 import math
+import os
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -361,6 +362,9 @@ class SimRigConfig:
     camera_noise: bool = True  # depth noise and extrinsic jitter, as during collection
     camera: CameraTiming = field(default_factory=CameraTiming)
     resolution: tuple[int, int] | None = None  # render size; None: 160x120 as in collection
+    # Niceness of the camera threads (Linux; 0 = as the loop). On a real rig the cameras'
+    # depth processing runs on their own chips: here it must not starve the control tick.
+    camera_nice: int = 0
     physics_wake_s: float = 0.005  # the physics thread catches up at least this often
     max_catchup_s: float = 0.25  # a longer stall is skipped (counted) rather than replayed
 
@@ -722,6 +726,8 @@ class SimRigCamera(Camera):
         return Frame(depth=depth, timestamp=stamp, camera=self.name, geom_ids=ids)
 
     def _run(self) -> None:
+        if self.rig.cfg.camera_nice:
+            lower_thread_priority(self.rig.cfg.camera_nice)
         t = self.timing
         period = 1.0 / t.rate_hz
         start = time.monotonic()
@@ -743,3 +749,13 @@ class SimRigCamera(Camera):
                 heapq.heappush(pending, (due, k, frame))
                 # A late thread skips the captures it missed instead of bunching them.
                 k = max(k + 1, math.floor((time.monotonic() - start - self.phase) / period) + 1)
+
+
+def lower_thread_priority(nice: int) -> bool:
+    """Raise the calling thread's niceness by `nice` (Linux threads have their own); True if set."""
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + nice)
+    except (AttributeError, OSError):
+        return False
+    return True

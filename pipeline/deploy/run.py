@@ -19,6 +19,7 @@ from pipeline.deploy.loop import (
     ActionSource,
     ControlLoop,
     LoopConfig,
+    LoopTuning,
     PolicySource,
     handle_signals,
 )
@@ -54,6 +55,7 @@ class DeployConfig:
     record_frames: bool = False  # also the depth frames used (about 1.5 MB/s)
     sim: SimRigConfig = field(default_factory=SimRigConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    tuning: LoopTuning = field(default_factory=LoopTuning)
 
     def __post_init__(self) -> None:
         if not self.dry_run and self.hardware is None:
@@ -145,6 +147,7 @@ def run_deploy(
         max_steps=max_steps,
         duration_s=cfg.duration_s,
         stop_on_success=cfg.stop_on_success and episode is None,
+        tuning=cfg.tuning,
     )
     out = cfg.out_dir()
     out.mkdir(parents=True, exist_ok=True)
@@ -198,6 +201,7 @@ def run_deploy(
         "timing": stats,
         "replay": replay,
         "sensor_errors": result.sensor_errors,
+        "clouds_built_ahead": result.prebuilt,
         "holds": [{"tick": r.index, "reason": r.hold_reason} for r in result.holds][:100],
         "bag": str(bag) if cfg.record else None,
         "bag_messages": dict(recorder.counts) if recorder is not None else {},

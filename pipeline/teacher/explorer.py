@@ -363,6 +363,7 @@ class ContactExplorer(torch.nn.Module):
             reward = reward + cfg.beta * r_e
         self.reset_episodes(done)
         self._stats.setdefault("finger_contact", []).append(contact.float().mean(0))
+        self._stats.setdefault("clusters", []).append(s)
         return reward, terms
 
     def reset_episodes(self, done: torch.Tensor) -> None:
@@ -383,7 +384,12 @@ class ContactExplorer(torch.nn.Module):
         """Coverage, clusters in use and per-finger contact rates."""
         out = {
             "coverage": float((self.counts > 0).double().mean()),
-            "clusters_in_use": float(self.cluster_seen.sum()),
+            # Distinct clusters the states fell into since the last update (the hash keeps
+            # learning, so the all-time count overstates what is in use now).
+            "clusters_in_use": float(torch.cat(self._stats["clusters"]).unique().numel())
+            if self._stats.get("clusters")
+            else 0.0,
+            "clusters_seen_total": float(self.cluster_seen.sum()),
             "clusters_with_contacts": float((self.counts.sum((1, 2)) > 0).sum()),
         }
         if self._stats.get("finger_contact"):
