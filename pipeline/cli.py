@@ -6,6 +6,7 @@ from typing import Annotated
 
 import tyro
 
+from pipeline.deploy.run import DeployConfig
 from pipeline.distill.collect import CollectConfig
 from pipeline.distill.train import DistillConfig
 from pipeline.sim.demo import SimDemoConfig
@@ -50,6 +51,13 @@ def distill(cfg: Annotated[DistillConfig, tyro.conf.arg(name="")]) -> None:
     run_distill(cfg)
 
 
+def deploy(cfg: Annotated[DeployConfig, tyro.conf.arg(name="")]) -> None:
+    """Run the 10 Hz control loop: the student (or --replay) on the simulated rig (--dry-run)."""
+    from pipeline.deploy.run import run_deploy
+
+    run_deploy(cfg)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the console script."""
     tyro.extras.subcommand_cli_from_dict(
@@ -59,6 +67,7 @@ def main(argv: list[str] | None = None) -> None:
             "teacher": teacher,
             "collect": collect,
             "distill": distill,
+            "deploy": deploy,
         },
         description="Sim-to-real pipeline for a LEAP hand on an xArm (ContactExplorer).",
         args=argv,

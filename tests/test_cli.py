@@ -35,6 +35,5 @@ def test_console_script_help_lists_working_stages():
     out = subprocess.run(
         [sys.executable, "-m", "pipeline.cli", "--help"], capture_output=True, text=True, check=True
     ).stdout
-    for stage in ("tasks", "sim-demo", "teacher", "collect", "distill"):
+    for stage in ("tasks", "sim-demo", "teacher", "collect", "distill", "deploy"):
         assert stage in out, stage
-    assert "deploy" not in out  # not built yet: not listed

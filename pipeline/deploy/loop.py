@@ -29,7 +29,6 @@ import threading
 import time
 import warnings
 from abc import ABC, abstractmethod
-from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -40,7 +39,7 @@ import torch
 from pipeline.deploy.robot import EpisodeOutcome, JointState, Robot
 from pipeline.distill.student import ObservationHistory, Student
 from pipeline.perception.cameras import Camera, Frame
-from pipeline.perception.pointcloud import BuiltCloud, EmptyPointCloudError, PointCloudBuilder
+from pipeline.perception.pointcloud import EmptyPointCloudError, PointCloudBuilder
 
 # ----- per-sensor ring buffers ----------------------------------------------------------------
 
@@ -107,17 +106,10 @@ class SensorPoller:
     A source that raises is reported in `errors` (and stops being fresh, so the loop holds).
     """
 
-    def __init__(
-        self,
-        sources: Sequence[tuple[SensorBuffer, Source]],
-        rate_hz: float = 200.0,
-        on_new: Callable[[str], None] | None = None,
-    ):
-        """on_new(name) is called (in the polling thread) after a new sample of `name`."""
+    def __init__(self, sources: Sequence[tuple[SensorBuffer, Source]], rate_hz: float = 200.0):
         if not rate_hz > 0:
             raise ValueError(f"poll rate must be > 0, got {rate_hz}")
         self.sources = list(sources)
-        self.on_new = on_new
         self.period = 1.0 / rate_hz
         self.errors: dict[str, str] = {}
         self._stop = threading.Event()
@@ -131,8 +123,8 @@ class SensorPoller:
             except Exception as e:  # a driver error must not kill the loop: it goes stale
                 self.errors[buf.name] = f"{type(e).__name__}: {e}"
                 continue
-            if got is not None and buf.push(got[0], got[1]) and self.on_new is not None:
-                self.on_new(buf.name)
+            if got is not None:
+                buf.push(got[0], got[1])
 
     def _run(self) -> None:
         while not self._stop.wait(self.period):
@@ -252,12 +244,17 @@ class ActionSource(ABC):
     """Where actions come from: the student, or a recorded episode."""
 
     name: str = "source"
+    # False for open-loop sources: the loop then sends before it builds the observation and
+    # calls `act(step, None, None)`.
+    needs_observation: bool = True
 
     def reset(self) -> None:
         """A new episode begins."""
 
     @abstractmethod
-    def act(self, step: int, points: torch.Tensor, proprio: torch.Tensor) -> np.ndarray | None:
+    def act(
+        self, step: int, points: torch.Tensor | None, proprio: torch.Tensor | None
+    ) -> np.ndarray | None:
         """(22,) action for sent step `step` from the (H, P, 4) cloud and (H, 23) proprio
         history; None when the source has nothing more to send."""
 
@@ -270,7 +267,11 @@ class PolicySource(ActionSource):
     def __init__(self, student: Student):
         self.student = student.eval()
 
-    def act(self, step: int, points: torch.Tensor, proprio: torch.Tensor) -> np.ndarray:
+    def act(
+        self, step: int, points: torch.Tensor | None, proprio: torch.Tensor | None
+    ) -> np.ndarray:
+        if points is None or proprio is None:
+            raise ValueError("the student needs the point cloud and proprio history")
         return self.student.act(points, proprio).numpy().astype(np.float64)
 
 
@@ -283,26 +284,27 @@ class LoopTuning:
 
     spin_s: float = 0.0015  # s busy-waited before each deadline (absorbs sleep jitter)
     poll_hz: float = 200.0  # how often the poller looks for new samples
-    # s before a deadline in which a new frame starts building its cloud ahead of the tick
-    # (a bit more than one 33 ms camera period); 0 builds every cloud in the tick.
-    prebuild_window_s: float = 0.045
-    prebuild_guard_s: float = 0.004  # s a build ahead must end before the tick wakes
     buffer_size: int = 16  # samples kept per sensor (0.5 s of a 30 Hz camera)
-    # s: Python hands the GIL to a waiting thread after this long; the default 5 ms let a
-    # camera thread's numpy work delay a tick's wake-up by up to 5 ms.
+    # s: Python hands the GIL to a waiting thread after this long. With Python's 5 ms a busy
+    # pure-Python thread delayed a 2 ms sleep's wake-up by 9 ms at p99, 2.4 ms with 0.5 ms
+    # (the full dry run, whose threads mostly sit in C, showed no difference).
     switch_interval_s: float = 0.0005
     torch_threads: int = 1  # one intra-op thread: spinning OpenMP workers steal the 2 cores
-    # SCHED_FIFO priority (1-99) for the tick thread, None: normal scheduling. Needs root or
-    # CAP_SYS_NICE; without them the loop warns and runs normally.
-    realtime_priority: int | None = None
+    # SCHED_FIFO priority (1-99) of the tick thread while it runs, None: normal scheduling.
+    # Measured on the loaded 2-core machine (60 s dry runs): p99 period deviation 0.05-0.17 ms
+    # against 1.6-4.6 ms, tick-to-send p99 12 ms against 16-21 ms. Needs root or
+    # CAP_SYS_NICE; without them the loop warns once and runs with normal scheduling.
+    realtime_priority: int | None = 10
 
     def __post_init__(self) -> None:
         if not self.switch_interval_s > 0 or self.torch_threads < 1:
             raise ValueError("switch_interval_s must be > 0 and torch_threads >= 1")
         if not self.poll_hz > 0 or self.buffer_size < 1:
             raise ValueError("poll_hz must be > 0 and buffer_size >= 1")
-        if self.prebuild_window_s < 0 or self.prebuild_guard_s < 0 or self.spin_s < 0:
-            raise ValueError("spin_s, prebuild_window_s and prebuild_guard_s must be >= 0")
+        if self.spin_s < 0:
+            raise ValueError(f"spin_s must be >= 0, got {self.spin_s}")
+        if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:
+            raise ValueError(f"realtime_priority must be in 1..99, got {self.realtime_priority}")
 
 
 @dataclass(frozen=True)
@@ -393,6 +395,8 @@ class TickSink(Protocol):
         frames: Sequence[Frame],
     ) -> None: ...
 
+    def event(self, stamp: float, text: str) -> None: ...
+
     def close(self) -> None: ...
 
 
@@ -405,7 +409,6 @@ class LoopResult:
     outcome: EpisodeOutcome | None  # from the simulated rig; None on hardware
     sensor_errors: dict[str, str]
     rate_hz: float
-    prebuilt: dict[str, int] = field(default_factory=dict)  # clouds built ahead: hits, misses
 
     @property
     def holds(self) -> list[TickRecord]:
@@ -423,119 +426,6 @@ class SensorWarmupError(RuntimeError):
 MaskProvider = Callable[[Frame], np.ndarray]  # frame -> (H, W) bool target mask
 
 
-class CloudPrebuilder:
-    """Builds the point cloud of each camera's newest frames shortly before a tick.
-
-    A tick needs the cloud of the newest frame per camera stamped at or before its deadline;
-    all of them have arrived by then. So when a frame arrives within `window_s` of the next
-    deadline, this thread builds the cloud of the newest frame set at once, and the tick,
-    looking it up by the frames' stamps, only has to infer. A set not built ahead (a frame that
-    arrived in the last milliseconds) is built by the tick itself: the cloud is the same either
-    way, only the latency differs.
-
-    Open3D holds the GIL for milliseconds per call, so a build running when the tick wakes
-    would delay the tick: a build only starts if the slowest of the recent ones would still
-    end `guard_s` before the deadline.
-    """
-
-    def __init__(
-        self,
-        builder: PointCloudBuilder,
-        mask: MaskProvider,
-        buffers: Sequence[SensorBuffer[Frame]],
-        window_s: float,
-        next_deadline: Callable[[], float | None],
-        guard_s: float = 0.004,
-    ):
-        self.builder, self.mask = builder, mask
-        self.buffers = list(buffers)
-        self.window_s = window_s
-        self.guard_s = guard_s
-        self.next_deadline = next_deadline
-        self._durations: deque[float] = deque([0.015], maxlen=20)  # s, recent build times
-        self.hits = self.misses = self.prebuilt = 0
-        self._cache: dict[tuple[float, ...], BuiltCloud | Exception] = {}
-        self._building: tuple[float, ...] | None = None
-        self._cond = threading.Condition()
-        self._wake = threading.Event()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def build(self, frames: Sequence[Frame]) -> BuiltCloud:
-        """The cloud of `frames` (one per camera, in camera order) with their masks."""
-        return self.builder.build(frames, [self.mask(f) for f in frames])
-
-    def notify(self, name: str) -> None:
-        """A sensor has a new sample (called from the poller's thread)."""
-        self._wake.set()
-
-    def get(self, frames: Sequence[Frame]) -> BuiltCloud:
-        """The cloud of `frames`: prebuilt if it was, else built now (in the caller's thread)."""
-        key = tuple(f.timestamp for f in frames)
-        with self._cond:
-            while self._building == key:
-                self._cond.wait()
-            got = self._cache.get(key)
-        if got is None:
-            self.misses += 1
-            return self.build(frames)
-        self.hits += 1
-        if isinstance(got, Exception):
-            raise got
-        return got
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            if not self._wake.wait(0.05):
-                continue
-            self._wake.clear()
-            deadline = self.next_deadline()
-            now = time.monotonic()
-            if deadline is None or deadline - now > self.window_s:
-                continue
-            if now + max(self._durations) > deadline - self.guard_s:
-                continue  # would still hold the GIL when the tick wakes: the tick builds it
-            samples = [b.latest() for b in self.buffers]
-            if any(s is None for s in samples):
-                continue
-            frames = [s.value for s in samples]  # type: ignore[union-attr]
-            key = tuple(f.timestamp for f in frames)
-            with self._cond:
-                if key in self._cache or self._building == key:
-                    continue
-                self._building = key
-            result: BuiltCloud | Exception
-            t = time.monotonic()
-            try:
-                result = self.build(frames)
-            except EmptyPointCloudError as e:
-                result = e  # the tick holds with this reason
-            self._durations.append(time.monotonic() - t)
-            with self._cond:
-                self._cache[key] = result
-                while len(self._cache) > 8:
-                    del self._cache[next(iter(self._cache))]
-                self._building = None
-                self.prebuilt += 1
-                self._cond.notify_all()
-
-    def start(self) -> None:
-        """Start the building thread (a window of 0 s disables it)."""
-        if self.window_s <= 0:
-            return
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="cloud-prebuilder", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        """Stop the thread (idempotent)."""
-        self._stop.set()
-        self._wake.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-
-
 class ControlLoop:
     """Runs the tick until the step or time budget, the source, success, or a stop request."""
 
@@ -550,7 +440,9 @@ class ControlLoop:
         history: ObservationHistory | None = None,
         recorder: TickSink | None = None,
         status: Callable[[], EpisodeOutcome] | None = None,
+        log: Callable[[str], None] = print,
     ):
+        """status: the rig's episode outcome (simulation only); log: where holds are reported."""
         if not cameras:
             raise ValueError("the control loop needs at least one camera")
         names = [c.name for c in cameras]
@@ -565,26 +457,17 @@ class ControlLoop:
         self.history = history or ObservationHistory(2)
         self.recorder = recorder
         self.status = status
+        self.log = log
         self.stop_event = threading.Event()
         self.stop_reason: str | None = None
         self.joints: SensorBuffer[JointState] = SensorBuffer("joints", cfg.tuning.buffer_size)
         self.frames: dict[str, SensorBuffer[Frame]] = {
             c.name: SensorBuffer(c.name, cfg.tuning.buffer_size) for c in self.cameras
         }
-        self._sched: TickScheduler | None = None
-        self.prebuilder = CloudPrebuilder(
-            builder,
-            mask,
-            list(self.frames.values()),
-            cfg.tuning.prebuild_window_s,
-            lambda: None if self._sched is None else self._sched.next_deadline,
-            cfg.tuning.prebuild_guard_s,
-        )
         self.poller = SensorPoller(
             [(self.joints, joint_source(robot))]
             + [(self.frames[c.name], camera_source(c)) for c in self.cameras],
             cfg.tuning.poll_hz,
-            on_new=self.prebuilder.notify,
         )
 
     def request_stop(self, reason: str) -> None:
@@ -599,13 +482,12 @@ class ControlLoop:
         cfg = self.cfg
         records: list[TickRecord] = []
         try:
+            self.poller.start()  # before realtime_settings: threads inherit the policy
             with realtime_settings(cfg.tuning):
-                self.poller.start()
-                self.prebuilder.start()
                 self._warm_up()
                 self.history.reset()
                 self.source.reset()
-                sched = self._sched = TickScheduler(cfg.rate_hz, cfg.tuning.spin_s, self.stop_event)
+                sched = TickScheduler(cfg.rate_hz, cfg.tuning.spin_s, self.stop_event)
                 sched.start()
                 end = None if cfg.duration_s is None else sched.deadline(0) + cfg.duration_s
                 step = 0  # actions sent so far (the source's index)
@@ -620,9 +502,13 @@ class ControlLoop:
                     rec, finished = self._tick(tick, step)
                     records.append(rec)
                     if rec.sent is not None:
+                        if hold_since is not None:
+                            self.log(f"tick {tick.index}: sensors fresh again, acting")
                         step += 1
                         hold_since = None
                     elif rec.held:
+                        if hold_since is None:
+                            self.log(f"tick {tick.index}: holding the robot: {rec.hold_reason}")
                         hold_since = tick.deadline if hold_since is None else hold_since
                         if tick.deadline - hold_since >= cfg.abort_after_hold_s:
                             self.request_stop(
@@ -640,8 +526,8 @@ class ControlLoop:
                 self.robot.hold()
             finally:
                 self.poller.stop()
-                self.prebuilder.stop()
                 if self.recorder is not None:
+                    self.recorder.event(time.monotonic(), f"stop: {self.stop_reason or 'error'}")
                     self.recorder.close()
         return LoopResult(
             records,
@@ -649,11 +535,6 @@ class ControlLoop:
             self.status() if self.status is not None else None,
             dict(self.poller.errors),
             cfg.rate_hz,
-            {
-                "built_ahead": self.prebuilder.prebuilt,
-                "hits": self.prebuilder.hits,
-                "misses": self.prebuilder.misses,
-            },
         )
 
     def _warm_up(self) -> None:
@@ -696,31 +577,47 @@ class ControlLoop:
             state = None if joint is None else joint.value
             return self._hold(rec, f"stale sensor: {', '.join(stale)}", state, None, used), False
         assert joint is not None
+        if not self.source.needs_observation:
+            # Open loop (replay): send first, so the send's timing is the tick's, not the
+            # cloud build's; the observation is still built for the recording.
+            action = self.source.act(step, None, None)
+            rec.decided = time.monotonic()
+            if action is None:
+                rec.finished = rec.decided
+                return rec, True
+            self._send(rec, action)
         # Phase: observation, with the perception code of training.
         try:
-            built = self.prebuilder.get(used)
+            built = self.builder.build(used, [self.mask(f) for f in used])
         except EmptyPointCloudError as e:
+            if rec.sent is not None:  # sent already: record the tick without a cloud
+                self._finish(rec, joint.value, None, used)
+                return rec, False
             return self._hold(rec, f"empty point cloud: {e}", joint.value, None, used), False
         cloud = built.points
         rec.num_voxels = built.num_voxels
         points, proprio = self.history.push(cloud, joint.value.positions)
         rec.observed = time.monotonic()
-        # Phase: the action (student inference, or the next recorded action).
-        action = self.source.act(step, points, proprio)
-        rec.decided = time.monotonic()
-        if action is None:
-            rec.finished = rec.decided
-            return rec, True
+        if self.source.needs_observation:
+            # Phase: the action (student inference).
+            action = self.source.act(step, points, proprio)
+            rec.decided = time.monotonic()
+            if action is None:
+                rec.finished = rec.decided
+                return rec, True
+            # Phase: send (training controller, then safety layer, inside the robot).
+            self._send(rec, action)
+        # Phase: hand off to the recorder; its thread serialises and writes.
+        self._finish(rec, joint.value, cloud, used)
+        return rec, False
+
+    def _send(self, rec: TickRecord, action: np.ndarray) -> None:
         rec.policy_action = np.asarray(action, dtype=np.float64).copy()
-        # Phase: send (training controller, then safety layer, inside the robot).
         rec.action = self.robot.send_action(rec.policy_action)
         rec.sent = time.monotonic()
         cmd = self.robot.last_command
         if cmd is not None:
             rec.targets, rec.limited = cmd.targets, cmd.limited
-        # Phase: hand off to the recorder; its thread serialises and writes.
-        self._finish(rec, joint.value, cloud, used)
-        return rec, False
 
     def _hold(
         self,
@@ -755,6 +652,9 @@ class ControlLoop:
 # ----- process settings and signals -----------------------------------------------------------
 
 
+_warned_no_rt: list[bool] = []  # warn once per process
+
+
 @contextlib.contextmanager
 def realtime_settings(tuning: LoopTuning) -> Iterator[None]:
     """Shorter GIL hand-offs, single-threaded torch and (optionally) SCHED_FIFO for the
@@ -769,11 +669,14 @@ def realtime_settings(tuning: LoopTuning) -> Iterator[None]:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(tuning.realtime_priority))
         except (AttributeError, OSError) as e:
             policy = None
-            warnings.warn(
-                f"cannot give the control tick SCHED_FIFO priority {tuning.realtime_priority} "
-                f"({e}); running with normal scheduling (needs root or CAP_SYS_NICE)",
-                stacklevel=3,
-            )
+            if not _warned_no_rt:
+                _warned_no_rt.append(True)
+                warnings.warn(
+                    f"cannot give the control tick SCHED_FIFO priority "
+                    f"{tuning.realtime_priority} ({e}); running with normal scheduling (needs "
+                    "root or CAP_SYS_NICE; --tuning.realtime-priority None silences this)",
+                    stacklevel=3,
+                )
     try:
         yield
     finally:

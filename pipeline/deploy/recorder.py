@@ -394,6 +394,14 @@ def timing_stats(records: Sequence[TickRecord], rate_hz: float) -> dict[str, Any
     latency = _ms([r.latency for r in sent if r.latency is not None])
     oldest = _ms([r.latency_oldest for r in sent if r.latency_oldest is not None])
     compute = _ms([r.sent - r.start for r in sent])  # type: ignore[operator]
+    # Age of the newest frame used at the tick's deadline: the camera side of the latency.
+    age = _ms(
+        [
+            r.deadline - max(v for v in r.frame_stamps.values() if v is not None)
+            for r in sent
+            if any(v is not None for v in r.frame_stamps.values())
+        ]
+    )
     # Arrival of the newest frame used -> send: what the loop itself adds to the latency.
     arrival = _ms(
         [
@@ -421,6 +429,8 @@ def timing_stats(records: Sequence[TickRecord], rate_hz: float) -> dict[str, Any
         "latency_max_ms": float(latency.max()) if len(latency) else None,
         "latency_oldest_p50_ms": _pct(oldest, 50),
         "latency_oldest_p99_ms": _pct(oldest, 99),
+        "frame_age_at_tick_p50_ms": _pct(age, 50),
+        "frame_age_at_tick_p99_ms": _pct(age, 99),
         "arrival_to_send_p50_ms": _pct(arrival, 50),
         "arrival_to_send_p99_ms": _pct(arrival, 99),
         "tick_to_send_p50_ms": _pct(compute, 50),

@@ -124,11 +124,14 @@ class ReplaySource(ActionSource):
     """Sends a recorded episode's actions 0 .. T-2, then reports that it has finished."""
 
     name = "replay"
+    needs_observation = False  # open loop: sent at the tick, before the cloud is built
 
     def __init__(self, episode: RecordedEpisode):
         self.episode = episode
 
-    def act(self, step: int, points: torch.Tensor, proprio: torch.Tensor) -> np.ndarray | None:
+    def act(
+        self, step: int, points: torch.Tensor | None, proprio: torch.Tensor | None
+    ) -> np.ndarray | None:
         if step >= len(self.episode) - 1:
             return None
         return self.episode.actions[step]
@@ -150,21 +153,29 @@ def pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 
 
 def replay_report(rig: SimRig, episode: RecordedEpisode, wait_s: float = 0.5) -> dict[str, Any]:
-    """How far the rig's object ended (and strayed) from the recording, per control step."""
+    """How far the rig's object ended (and strayed) from the recording, per control step.
+
+    Also the largest robot joint error over the episode (rad), which isolates the action path
+    (controller, safety layer, timing) from the object's contact dynamics.
+    """
     final = len(episode) - 1
     deadline = time.monotonic() + wait_s
-    while len(rig.monitor.object_poses) <= final and time.monotonic() < deadline:
+    while len(rig.monitor.qpos) <= final and time.monotonic() < deadline:
         rig.advance()
         time.sleep(0.005)
-    poses = list(rig.monitor.object_poses)
-    a = rig.task.target_qpos
-    errors = [
-        pose_error(poses[k], episode.qpos[k, a : a + 7]) for k in range(min(len(poses), final + 1))
-    ]
-    if len(poses) <= final:
+    qpos = list(rig.monitor.qpos)
+    if len(qpos) <= final:
         raise RuntimeError(
-            f"the rig reached control step {len(poses) - 1} of {final}: the replay stopped early"
+            f"the rig reached control step {len(qpos) - 1} of {final}: the replay stopped early"
         )
+    a = rig.task.target_qpos
+    idx = rig.task.robot
+    joints = np.concatenate([idx.arm_qpos, idx.hand_qpos])
+    errors = [pose_error(qpos[k][a : a + 7], episode.qpos[k, a : a + 7]) for k in range(final + 1)]
+    joint_err = max(
+        float(np.abs(qpos[k][joints] - episode.qpos[k, joints]).max()) for k in range(final + 1)
+    )
+    moved = episode.qpos[final, a : a + 3] - episode.qpos[0, a : a + 3]
     pos, ang = errors[final]
     return {
         "episode": episode.index,
@@ -174,7 +185,9 @@ def replay_report(rig: SimRig, episode: RecordedEpisode, wait_s: float = 0.5) ->
         "final_angle_error_deg": ang,
         "max_position_error_m": max(e[0] for e in errors),
         "max_angle_error_deg": max(e[1] for e in errors),
-        "object_moved_m": float(
-            np.linalg.norm(episode.qpos[final, a : a + 3] - episode.qpos[0, a : a + 3])
+        "max_joint_error_rad": joint_err,
+        "object_moved_m": float(np.linalg.norm(moved)),
+        "robot_moved_rad": float(
+            np.abs(episode.qpos[final, joints] - episode.qpos[0, joints]).max()
         ),
     }

@@ -22,7 +22,6 @@ from __future__ import annotations
 import contextlib
 import heapq
 import math
-import os
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -358,13 +357,9 @@ class SimRigConfig:
 
     seed: int = 0  # initial scene (the task's reset) and camera noise
     domain_randomization: bool = False  # physics randomisation of the scene at its reset
-    cameras: bool = True  # run the camera threads (replay tests may switch them off)
     camera_noise: bool = True  # depth noise and extrinsic jitter, as during collection
     camera: CameraTiming = field(default_factory=CameraTiming)
     resolution: tuple[int, int] | None = None  # render size; None: 160x120 as in collection
-    # Niceness of the camera threads (Linux; 0 = as the loop). On a real rig the cameras'
-    # depth processing runs on their own chips: here it must not starve the control tick.
-    camera_nice: int = 0
     physics_wake_s: float = 0.005  # the physics thread catches up at least this often
     max_catchup_s: float = 0.25  # a longer stall is skipped (counted) rather than replayed
 
@@ -404,15 +399,17 @@ class EpisodeMonitor:
         self.steps = 0
         self.success_step: int | None = None
         self.failed = False
-        self.object_poses: list[np.ndarray] = []  # (7,) per control step, index = step
+        self.qpos: list[np.ndarray] = []  # (nq,) at each control step, index = step
+
+    @property
+    def object_poses(self) -> list[np.ndarray]:
+        """(7,) target object pose (position, wxyz) at each control step."""
+        a = self.sim.task.target_qpos
+        return [q[a : a + 7] for q in self.qpos]
 
     def observe(self) -> None:
         """Record the initial state (control step 0)."""
-        self.object_poses.append(self._pose())
-
-    def _pose(self) -> np.ndarray:
-        t = self.sim.task
-        return self.sim.datas[0].qpos[t.target_qpos : t.target_qpos + 7].copy()
+        self.qpos.append(self.sim.datas[0].qpos.copy())
 
     def evaluate(self) -> None:
         """One control period of simulated time has passed: update success and failure."""
@@ -429,7 +426,7 @@ class EpisodeMonitor:
         if bool(success[0]) and self.success_step is None:
             self.success_step = self.steps
         self.failed |= bool(task.failed(r)[0])
-        self.object_poses.append(self._pose())
+        self.qpos.append(sim.datas[0].qpos.copy())
 
 
 class SimRig:
@@ -470,14 +467,10 @@ class SimRig:
         self.calibration: RigCalibration = default_rig()
         rng = np.random.default_rng([cfg.seed, 7])
         noise = DepthNoise() if cfg.camera_noise else None
-        self.cameras: list[SimRigCamera] = (
-            [
-                SimRigCamera(self, cal, cfg.camera, cfg.resolution, noise, rng.spawn(1)[0])
-                for cal in self.calibration.cameras
-            ]
-            if cfg.cameras
-            else []
-        )
+        self.cameras: list[SimRigCamera] = [
+            SimRigCamera(self, cal, cfg.camera, cfg.resolution, noise, rng.spawn(1)[0])
+            for cal in self.calibration.cameras
+        ]
         self.robot = ArmHandRobot(SimJointDriver(self), task, safety)
 
     # ----- lifecycle --------------------------------------------------------------------------
@@ -726,8 +719,6 @@ class SimRigCamera(Camera):
         return Frame(depth=depth, timestamp=stamp, camera=self.name, geom_ids=ids)
 
     def _run(self) -> None:
-        if self.rig.cfg.camera_nice:
-            lower_thread_priority(self.rig.cfg.camera_nice)
         t = self.timing
         period = 1.0 / t.rate_hz
         start = time.monotonic()
@@ -749,13 +740,3 @@ class SimRigCamera(Camera):
                 heapq.heappush(pending, (due, k, frame))
                 # A late thread skips the captures it missed instead of bunching them.
                 k = max(k + 1, math.floor((time.monotonic() - start - self.phase) / period) + 1)
-
-
-def lower_thread_priority(nice: int) -> bool:
-    """Raise the calling thread's niceness by `nice` (Linux threads have their own); True if set."""
-    try:
-        tid = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + nice)
-    except (AttributeError, OSError):
-        return False
-    return True

@@ -201,7 +201,6 @@ def run_deploy(
         "timing": stats,
         "replay": replay,
         "sensor_errors": result.sensor_errors,
-        "clouds_built_ahead": result.prebuilt,
         "holds": [{"tick": r.index, "reason": r.hold_reason} for r in result.holds][:100],
         "bag": str(bag) if cfg.record else None,
         "bag_messages": dict(recorder.counts) if recorder is not None else {},

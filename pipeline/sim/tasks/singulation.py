@@ -86,7 +86,8 @@ class Singulation(HandArmTask):
     def _resolve(self, model: mujoco.MjModel) -> None:
         super()._resolve(model)
         self._mocap = np.array(
-            [model.body_mocapid[model.body(f"book{k}").id] for k in range(self.num_non_targets)]
+            [model.body_mocapid[model.body(f"book{k}").id] for k in range(self.num_non_targets)],
+            dtype=int,  # an index array even when there are no other books
         )
 
     def contact_group_geoms(self, model: mujoco.MjModel) -> dict[str, list[str]]:

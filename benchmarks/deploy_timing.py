@@ -1,0 +1,144 @@
+"""Deploy loop timing: a dry run of `pipeline deploy` on the real-time simulated rig.
+
+Runs the full path (camera threads rendering at 30 Hz, physics in real time, poller, cloud
+building, student inference, safety layer, ROS 2 bag recording) for --seconds and prints
+the tick period (mean, p99 deviation from 100 ms), the sensor-to-action latency (capture of
+the newest frame used -> send, p50 / p99), what the loop itself adds (frame arrival -> send,
+tick -> send), overruns and holds. Writes data/benchmarks/deploy_timing.json.
+
+Targets on the 2-core dev machine: p99 period deviation <= 2 ms, p99 sensor-to-action latency
+<= 30 ms, no overruns. The latency includes the simulated cameras' transport delay (15-35 ms
+by default, `--camera-delay-ms`) and the wait for the next tick (up to one 33 ms frame
+period), which no loop can remove: see `floor` in the JSON.
+"""
+
+from __future__ import annotations
+
+import pipeline  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+import argparse
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+from pipeline.deploy import CameraTiming, DeployConfig, LoopTuning, SimRigConfig, run_deploy
+from pipeline.distill.student import Student, latest_student, save_student
+from pipeline.sim.tasks import DEFAULT_TASK
+from pipeline.teacher.checkpoint import CheckpointError
+
+TARGETS = {"period_p99_dev_ms": 2.0, "latency_p99_ms": 30.0, "overruns": 0}
+
+
+def student_path(arg: str | None, tmp: Path) -> tuple[Path, str]:
+    """The student to run: --student, else the newest trained one, else a random-init one."""
+    if arg:
+        return Path(arg), "given"
+    try:
+        return latest_student(DEFAULT_TASK), "newest trained"
+    except CheckpointError:
+        torch.manual_seed(0)
+        path = tmp / "student.safetensors"
+        save_student(path, Student(), {"task": DEFAULT_TASK})
+        return path, "random init (no trained student found)"
+
+
+# What --variants can compare against the defaults (LoopTuning fields).
+VARIANTS = {
+    "default": {},  # SCHED_FIFO priority 10 for the tick thread where permitted
+    "normal_sched": {"realtime_priority": None},  # the tick thread scheduled like the rest
+    "py_switch": {"switch_interval_s": 0.005},  # Python's default GIL hand-off interval
+    "no_spin": {"spin_s": 0.0},  # sleep only, no busy-wait before the deadline
+}
+
+
+def run(seconds: float, student: Path, tmp: Path, name: str, args: argparse.Namespace) -> dict:
+    lo, hi = args.camera_delay_ms
+    cfg = DeployConfig(
+        dry_run=True,
+        student=student,
+        duration_s=seconds,
+        stop_on_success=False,
+        out=tmp / name,
+        record=not args.no_record,
+        sim=SimRigConfig(camera=CameraTiming(delay_min_s=lo * 1e-3, delay_max_s=hi * 1e-3)),
+        tuning=LoopTuning(**VARIANTS[name]),
+    )
+    return run_deploy(cfg)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--student", default=None, help="checkpoint (default: newest, else random)")
+    ap.add_argument("--camera-delay-ms", type=float, nargs=2, default=(15.0, 35.0))
+    ap.add_argument(
+        "--variants", default="default", help=f"comma-separated, of: {', '.join(VARIANTS)}"
+    )
+    ap.add_argument("--no-record", action="store_true", help="skip the ROS 2 bag")
+    ap.add_argument("--out", default="data/benchmarks/deploy_timing.json")
+    args = ap.parse_args()
+
+    load_before = os.getloadavg()
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        path, origin = student_path(args.student, tmp)
+        names = [v.strip() for v in args.variants.split(",") if v.strip()]
+        unknown = [n for n in names if n not in VARIANTS]
+        if unknown:
+            raise SystemExit(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
+        for name in names:
+            summary = run(args.seconds, path, tmp, name, args)
+            results[name] = {
+                "timing": summary["timing"],
+                "bag_messages": summary["bag_messages"],
+                "outcome": summary["outcome"],
+            }
+    load_after = os.getloadavg()
+
+    lo, hi = args.camera_delay_ms
+    t = results[names[0]]["timing"]
+    met = {k: (t[k] is not None and t[k] <= v) for k, v in TARGETS.items()}
+    report = {
+        "seconds": args.seconds,
+        "student": origin,
+        "camera_delay_ms": [lo, hi],
+        "machine": {
+            "cpus": os.cpu_count(),
+            "loadavg_before": load_before,
+            "loadavg_after": load_after,
+        },
+        # Newest-frame age at a tick is at least the transport delay; a free-running 30 Hz
+        # camera adds up to one frame period of waiting for the tick.
+        "floor": {"min_delay_ms": lo, "max_delay_plus_frame_period_ms": hi + 1000 / 30},
+        "targets": TARGETS,
+        "targets_met": met,
+        "tuning": {n: VARIANTS[n] for n in names},
+        "runs": results,
+    }
+    print(
+        f"deploy timing, {args.seconds:g} s dry run ({origin} student), load {load_before[0]:.2f}"
+    )
+    for name, r in results.items():
+        s = r["timing"]
+        print(
+            f"  {name:12s} period {s['period_mean_ms']:.3f} ms mean, p99 dev "
+            f"{s['period_p99_dev_ms']:.2f} ms | sensor-to-action p50 {s['latency_p50_ms']:.1f} / "
+            f"p99 {s['latency_p99_ms']:.1f} ms (newest frame's age at the tick p50 "
+            f"{s['frame_age_at_tick_p50_ms']:.1f} / p99 {s['frame_age_at_tick_p99_ms']:.1f}) | "
+            f"arrival-to-send p50 "
+            f"{s['arrival_to_send_p50_ms']:.1f} / p99 {s['arrival_to_send_p99_ms']:.1f} ms | "
+            f"tick-to-send p50 {s['tick_to_send_p50_ms']:.1f} / p99 {s['tick_to_send_p99_ms']:.1f}"
+            f" ms | overruns {s['overruns']} | holds {s['holds']}"
+        )
+    print("  targets: " + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in met.items()))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2))
+    print(f"  json     {out}")
+
+
+if __name__ == "__main__":
+    main()

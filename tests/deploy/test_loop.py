@@ -1,0 +1,370 @@
+"""The control loop's parts: tick scheduler, newest-before-tick selection, stale holds, signals."""
+
+from __future__ import annotations
+
+import pipeline  # noqa: F401  (first: sets OpenMP env vars before anything loads torch)
+
+# isort: split
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pipeline.deploy.loop import (
+    ActionSource,
+    ControlLoop,
+    LoopConfig,
+    LoopTuning,
+    SensorBuffer,
+    SensorWarmupError,
+    TickScheduler,
+    handle_signals,
+    realtime_settings,
+)
+from pipeline.deploy.robot import JointState, Robot
+from pipeline.perception.calibration import CameraCalibration, Extrinsics, Intrinsics
+from pipeline.perception.cameras import Camera, Frame
+
+# ----- tick scheduler -------------------------------------------------------------------------
+
+
+@pytest.fixture
+def cpu_load():
+    """A core's worth of busy work in another process, plus a GIL-hogging thread here."""
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])]
+    stop = threading.Event()
+
+    def spin() -> None:
+        x = 0
+        while not stop.is_set():
+            x += 1
+
+    th = threading.Thread(target=spin, daemon=True)
+    th.start()
+    yield
+    stop.set()
+    th.join()
+    for p in hogs:
+        p.kill()
+        p.wait()
+
+
+def test_scheduler_keeps_its_period_under_cpu_load(cpu_load):
+    rate, n = 50.0, 50
+    period = 1.0 / rate
+    sched = TickScheduler(rate, spin_s=0.0015)
+    with realtime_settings(LoopTuning()):
+        sched.start()
+        ticks = [sched.wait() for _ in range(n)]
+        # The naive loop for comparison: sleep one period after each tick.
+        t, naive = time.monotonic(), []
+        for _ in range(n):
+            time.sleep(period)
+            naive.append(time.monotonic())
+    assert all(t is not None for t in ticks)
+    starts = np.array([t.start for t in ticks])
+    index = np.array([t.index for t in ticks])
+    # Absolute deadlines: tick k is due at t0 + k * period whatever happened before.
+    np.testing.assert_allclose([t.deadline for t in ticks], sched.t0 + index * period)
+    late = starts - (sched.t0 + index * period)
+    assert late.min() >= 0  # never early
+    assert np.median(late) < 0.002 and np.percentile(late, 90) < 0.01
+    # No drift: the mean period is the nominal one, where sleeping a period drifts.
+    drift = starts[-1] - sched.t0 - index[-1] * period
+    naive_drift = naive[-1] - t - n * period
+    assert drift < 0.01 and drift < naive_drift
+    assert (starts[-1] - starts[0]) / (index[-1] - index[0]) == pytest.approx(period, abs=3e-4)
+
+
+def test_scheduler_skips_missed_ticks_instead_of_bunching():
+    sched = TickScheduler(20.0, spin_s=0.001)
+    sched.start()
+    first = sched.wait()
+    time.sleep(0.18)  # the work of tick 0 overran three and a half periods
+    late = sched.wait()
+    after = sched.wait()
+    assert first is not None and late is not None and after is not None
+    assert late.skipped >= 2 and late.index == first.index + 1 + late.skipped
+    assert late.deadline == pytest.approx(sched.t0 + late.index * 0.05)
+    assert after.index == late.index + 1 and after.skipped == 0
+
+
+def test_scheduler_returns_none_when_stopped():
+    stop = threading.Event()
+    sched = TickScheduler(1.0, stop=stop)
+    sched.start()
+    threading.Timer(0.05, stop.set).start()
+    t = time.monotonic()
+    assert sched.wait() is None
+    assert time.monotonic() - t < 0.5
+
+
+def test_bad_rates_are_refused():
+    with pytest.raises(ValueError, match="rate"):
+        TickScheduler(0.0)
+    with pytest.raises(ValueError, match="spin_s"):
+        TickScheduler(10.0, spin_s=0.2)
+    with pytest.raises(ValueError, match="max_sensor_age_s"):
+        LoopConfig(max_sensor_age_s=0.0)
+
+
+# ----- newest-before-tick selection -----------------------------------------------------------
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.floats(0.0, 10.0, allow_nan=False), min_size=1, max_size=40),
+    st.lists(st.floats(-1.0, 11.0, allow_nan=False), min_size=1, max_size=10),
+    st.integers(1, 16),
+)
+def test_newest_before_matches_brute_force(stamps, queries, capacity):
+    """Pushed in arbitrary order (late, duplicate), the buffer keeps the newest `capacity`."""
+    buf: SensorBuffer[int] = SensorBuffer("cam", capacity)
+    for i, s in enumerate(stamps):
+        buf.push(s, i)
+    kept = sorted(set(stamps))
+    # Eviction happens as samples arrive; what survives is at most `capacity` samples, all
+    # at least as new as the newest `capacity` distinct stamps seen when they arrived.
+    assert len(buf) <= capacity
+    for q in queries:
+        got = buf.newest_before(q)
+        held = [s for s in buf._stamps if s <= q]
+        if got is None:
+            assert not held
+        else:
+            assert got.timestamp == max(held) and got.timestamp <= q
+    assert buf.latest() is not None and buf.latest().timestamp == kept[-1]
+
+
+def test_selection_on_a_jittered_30hz_stream():
+    """Frames captured at 30 Hz, delivered 15-35 ms later: a tick gets the newest stamped
+    before it, even when a newer frame (captured after the tick) has already arrived."""
+    rng = np.random.default_rng(0)
+    capture = 0.005 + np.arange(60) / 30.0
+    arrival = capture + rng.uniform(0.015, 0.035, len(capture))
+    buf: SensorBuffer[int] = SensorBuffer("cam", 16)
+    for tick in np.arange(0.1, 1.9, 0.1):
+        poll = tick + 0.04  # the loop looks late: frames stamped after the tick are in
+        for i in np.flatnonzero(arrival <= poll):
+            buf.push(float(capture[i]), int(i), received=float(arrival[i]))
+        got = buf.newest_before(float(tick))
+        want = int(np.flatnonzero(capture <= tick)[-1])
+        assert got is not None and got.value == want
+
+
+def test_duplicate_and_old_samples_are_ignored():
+    buf: SensorBuffer[str] = SensorBuffer("joints", 2)
+    assert buf.push(1.0, "a") and buf.push(2.0, "b")
+    assert not buf.push(2.0, "again")  # same stamp: a poll that found nothing new
+    assert not buf.push(0.5, "too old")  # older than everything kept
+    assert buf.push(1.5, "late")
+    assert [s.value for s in buf._samples] == ["late", "b"]
+    with pytest.raises(ValueError, match="finite"):
+        buf.push(float("nan"), "x")
+
+
+# ----- the loop with fakes --------------------------------------------------------------------
+
+CAL = CameraCalibration("cam0", Intrinsics.d435(64, 48), Extrinsics.identity())
+
+
+class FakeCamera(Camera):
+    """30 Hz frames stamped at read time; `freeze()` stops new ones (a stalled camera)."""
+
+    def __init__(self, name: str = "cam0"):
+        self._cal = CameraCalibration(name, CAL.intrinsics, CAL.extrinsics)
+        self.frozen: Frame | None = None
+        self.silent = False
+
+    @property
+    def calibration(self) -> CameraCalibration:
+        return self._cal
+
+    def latest(self) -> Frame | None:
+        if self.silent:
+            return None
+        if self.frozen is not None:
+            return self.frozen
+        now = time.monotonic()
+        stamp = np.floor(now * 30.0) / 30.0 - 0.02  # captured 20-53 ms ago
+        return Frame(np.ones((48, 64), np.float32), float(stamp), self.name)
+
+    def freeze(self) -> None:
+        self.frozen = self.latest()
+
+
+class FakeRobot(Robot):
+    """Counts what the loop asks of it."""
+
+    def __init__(self):
+        self.sent: list[np.ndarray] = []
+        self.events: list[str] = []
+        self._connected = True
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return tuple(f"j{i}" for i in range(23))
+
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
+
+    def connect(self) -> None:
+        self._connected = True
+
+    def disconnect(self) -> None:
+        self._connected = False
+
+    def joint_state(self) -> JointState:
+        return JointState(np.zeros(23), time.monotonic())
+
+    def send_action(self, action: np.ndarray) -> np.ndarray:
+        self.sent.append(np.asarray(action))
+        self.events.append("send")
+        return np.clip(action, -1, 1)
+
+    def hold(self) -> None:
+        self.events.append("hold")
+
+
+@dataclass
+class FakeCloud:
+    points: np.ndarray
+    num_voxels: int = 1024
+
+
+class FakeBuilder:
+    """Stands in for PointCloudBuilder: a constant cloud."""
+
+    def build(self, frames, masks) -> FakeCloud:
+        assert len(frames) == len(masks)
+        return FakeCloud(np.zeros((1024, 4), np.float32))
+
+
+class ZeroSource(ActionSource):
+    name = "zeros"
+
+    def __init__(self, on_step=None):
+        self.on_step = on_step
+
+    def act(self, step, points, proprio):
+        assert points.shape == (2, 1024, 4) and proprio.shape == (2, 23)
+        if self.on_step is not None:
+            self.on_step(step)
+        return np.zeros(22)
+
+
+class ListSink:
+    def __init__(self):
+        self.records = []
+        self.closed = False
+
+    def write(self, record, joint, cloud, frames) -> None:
+        self.records.append(record)
+
+    def event(self, stamp, text) -> None:
+        self.events = [*getattr(self, "events", []), text]
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def make_loop(cameras, source, robot=None, sink=None, **cfg) -> ControlLoop:
+    cfg.setdefault("max_sensor_age_s", 0.15)
+    return ControlLoop(
+        LoopConfig(rate_hz=20.0, **cfg),
+        robot or FakeRobot(),
+        cameras,
+        source,
+        FakeBuilder(),  # type: ignore[arg-type]
+        lambda f: np.zeros(f.shape, bool),
+        recorder=sink,
+    )
+
+
+def test_a_stale_camera_makes_the_loop_hold_and_report_it():
+    cams = [FakeCamera("left"), FakeCamera("right")]
+    robot, sink = FakeRobot(), ListSink()
+    threading.Timer(0.4, cams[1].freeze).start()  # the right camera stalls ...
+    threading.Timer(1.0, lambda: setattr(cams[1], "frozen", None)).start()  # ... and recovers
+    res = make_loop(cams, ZeroSource(), robot, sink, max_steps=28).run()
+    held = [r for r in res.records if r.held]
+    assert held, "a camera silent for 0.6 s must trigger holds"
+    assert all("right" in r.hold_reason and "left" not in r.hold_reason for r in held)
+    first = held[0]
+    frozen_at = first.frame_stamps["right"]
+    assert first.deadline - frozen_at > 0.15  # held as soon as the frame got too old ...
+    before = [r for r in res.records if r.index < first.index]
+    assert before and all(not r.held for r in before[-3:])  # ... and not before
+    assert not res.records[-1].held  # the camera came back: the loop acts again
+    assert robot.events.count("hold") >= len(held)
+    assert sink.closed and len(sink.records) == len(res.records)
+
+
+def test_a_sensor_that_never_delivers_fails_the_warm_up_clearly():
+    cam = FakeCamera()
+    cam.silent = True
+    loop = make_loop([cam], ZeroSource(), warmup_timeout_s=0.2)
+    with pytest.raises(SensorWarmupError, match="cam0"):
+        loop.run()
+
+
+def test_sigterm_stops_the_loop_and_holds_the_robot():
+    robot, sink = FakeRobot(), ListSink()
+    loop = make_loop([FakeCamera()], ZeroSource(), robot, sink, max_steps=1000)
+    assert threading.current_thread() is threading.main_thread()
+    previous = signal.getsignal(signal.SIGTERM)
+    threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGTERM)).start()
+    t = time.monotonic()
+    with handle_signals(loop):
+        res = loop.run()
+    assert time.monotonic() - t < 3.0
+    assert res.stop_reason == "signal SIGTERM"
+    assert robot.events[-1] == "hold"  # stopped safely after the last command
+    assert sink.closed and sink.events == ["stop: signal SIGTERM"]
+    assert signal.getsignal(signal.SIGTERM) is previous  # handler restored
+
+
+def test_the_signal_handler_called_directly_stops_a_loop_in_a_thread():
+    robot, sink = FakeRobot(), ListSink()
+    holder = {}
+
+    def on_step(step: int) -> None:
+        if step == 3:
+            holder["handler"](signal.SIGINT, None)
+
+    loop = make_loop([FakeCamera()], ZeroSource(on_step), robot, sink, max_steps=1000)
+    out = {}
+
+    def run() -> None:
+        with handle_signals(loop) as handler:  # not the main thread: nothing is installed
+            holder["handler"] = handler
+            out["res"] = loop.run()
+
+    th = threading.Thread(target=run)
+    th.start()
+    th.join(timeout=5)
+    assert out["res"].stop_reason == "signal SIGINT"
+    assert len(robot.sent) == 4 and robot.events[-1] == "hold" and sink.closed
+
+
+def test_without_realtime_permission_the_loop_warns_and_runs(monkeypatch):
+    import pipeline.deploy.loop as loop_mod
+
+    def refuse(*args):
+        raise PermissionError("Operation not permitted")
+
+    monkeypatch.setattr(loop_mod.os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(loop_mod, "_warned_no_rt", [])
+    with pytest.warns(UserWarning, match="normal scheduling"), realtime_settings(LoopTuning()):
+        assert sys.getswitchinterval() == LoopTuning().switch_interval_s
+    with pytest.raises(ValueError, match=r"1\.\.99"):
+        LoopTuning(realtime_priority=0)

@@ -1,0 +1,125 @@
+"""The action path matches training; the simulated rig runs in real time behind the interfaces."""
+
+from __future__ import annotations
+
+import pipeline  # noqa: F401  (first: sets OpenMP env vars before anything loads torch)
+
+# isort: split
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.deploy.robot import ActionConverter, CameraTiming, SimRig, SimRigConfig
+from pipeline.perception.cameras import Camera
+from pipeline.sim.batch import BatchedSim
+
+
+def sensor_joints(sim: BatchedSim) -> np.ndarray:
+    """(23,) joint positions as the batched simulation's proprio reads them."""
+    t, s = sim.task, sim.datas[0].sensordata
+    return np.concatenate([s[t.sensor_index["arm_q"][0]], s[t.sensor_index["hand_q"][0]]])
+
+
+def test_the_converter_computes_the_training_controllers_targets():
+    """From measured joints only, the deploy action path reproduces BatchedSim's actuator
+    targets step for step (the same ArmHandController, fed by forward kinematics)."""
+    sim = BatchedSim("singulation", 1, seed=2, threads=1)
+    sim.reset()
+    conv = ActionConverter(sim.task)
+    q0 = sensor_joints(sim)
+    conv.reset(q0, q0)  # a reset puts actuator targets at the joint positions
+    idx = sim.task.robot
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(12):
+        a = torch.rand(1, 22, generator=gen) * 2 - 1
+        targets = conv.compute(a[0].double().numpy(), sensor_joints(sim))
+        sim.step(a)
+        ctrl = sim.datas[0].ctrl
+        np.testing.assert_allclose(
+            targets, np.concatenate([ctrl[idx.arm_act], ctrl[idx.hand_act]]), atol=1e-12
+        )
+    sim.close()
+
+
+@pytest.fixture(scope="module")
+def rig():
+    cfg = SimRigConfig(
+        camera_noise=False, camera=CameraTiming(delay_min_s=0.015, delay_max_s=0.035)
+    )
+    with SimRig("singulation", cfg) as r:
+        yield r
+
+
+def test_the_rig_world_moves_in_real_time(rig):
+    t0, s0 = time.monotonic(), rig.outcome().control_steps
+    time.sleep(0.6)
+    rig.advance()
+    steps = rig.outcome().control_steps - s0
+    elapsed = time.monotonic() - t0
+    assert abs(steps - elapsed * 10) <= 1.5  # 10 control periods of simulated time per second
+    assert rig.state_time == pytest.approx(time.monotonic(), abs=0.01)
+
+
+def test_rig_cameras_deliver_30hz_frames_stamped_with_capture_time(rig):
+    cams = rig.cameras
+    assert len(cams) == 2 and all(isinstance(c, Camera) for c in cams)
+    seen = {c.name: [] for c in cams}
+    t_end = time.monotonic() + 0.6
+    while time.monotonic() < t_end:
+        for c in cams:
+            f = c.latest()
+            if f is not None and (not seen[c.name] or seen[c.name][-1][0] != f.timestamp):
+                seen[c.name].append((f.timestamp, time.monotonic()))
+        time.sleep(0.001)
+    for name, frames in seen.items():
+        stamps = np.array([s for s, _ in frames])
+        assert 15 <= len(frames) <= 20, name  # 30 Hz for 0.6 s
+        assert np.all(np.diff(stamps) > 0.025)
+        delay = np.array([r - s for s, r in frames])
+        assert delay.min() >= 0.015 and np.median(delay) < 0.045, delay
+    f = cams[0].latest()
+    assert f.depth.shape == (120, 160) and f.geom_ids is not None and (f.depth > 0).any()
+
+
+def test_send_action_clips_and_moves_the_arm(rig):
+    robot = rig.robot
+    before = robot.joint_state()
+    sent = robot.send_action(np.array([5.0, 0, -5.0, *([0.0] * 19)]))
+    assert sent[0] == 1.0 and sent[2] == -1.0
+    for _ in range(5):
+        time.sleep(0.1)
+        robot.send_action(np.array([1.0, *([0.0] * 21)]))
+    after = robot.joint_state()
+    assert after.timestamp > before.timestamp
+    assert np.abs(after.positions[:7] - before.positions[:7]).max() > 0.01
+    cmd = robot.last_command
+    assert cmd is not None and cmd.targets.shape == (23,) and not cmd.hold
+    with pytest.raises(ValueError, match=r"\(22,\)"):
+        robot.send_action(np.zeros(23))
+
+
+def test_hold_stops_the_arm_where_it_is(rig):
+    robot = rig.robot
+    for _ in range(3):
+        robot.send_action(np.array([0.0, 1.0, *([0.0] * 20)]))
+        time.sleep(0.05)
+    robot.hold()
+    cmd = robot.last_command
+    assert cmd is not None and cmd.hold
+    np.testing.assert_allclose(cmd.targets[:7], cmd.state.positions[:7], atol=1e-9)
+    time.sleep(0.3)
+    q1 = robot.joint_state().positions
+    time.sleep(0.2)
+    q2 = robot.joint_state().positions
+    assert np.abs(q2[:7] - q1[:7]).max() < 2e-3  # at rest
+
+
+def test_bad_rig_inputs_are_refused(rig):
+    with pytest.raises(ValueError, match="qpos"):
+        rig.reset_to(np.zeros(3), np.zeros(3))
+    with pytest.raises(ValueError, match="22-d actions"):
+        SimRig("box_push")
+    with pytest.raises(ValueError, match="delays"):
+        CameraTiming(delay_min_s=0.05, delay_max_s=0.01)
