@@ -14,7 +14,7 @@ test: setup lint
 	$(VENV)/python -m pytest tests
 
 demo: setup
-	$(VENV)/pipeline sim-demo
+	@bash scripts/demo.sh
 
 bench: setup
 	@for b in benchmarks/*.py; do echo "== $$b"; $(VENV)/python $$b || exit 1; done

@@ -16,6 +16,7 @@ import dataclasses
 import json
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,8 @@ from pipeline.teacher.checkpoint import (
 )
 from pipeline.teacher.explorer import ContactExplorerConfig
 from pipeline.teacher.ppo import PPO, PPOConfig
+
+RECENT = 200  # finished training episodes behind `train_success` and `episode_return`
 
 
 @dataclass(frozen=True)
@@ -297,9 +300,9 @@ class TeacherRun:
             for k, v in terms.items():
                 tally["terms"][k] = tally["terms"].get(k, 0.0) + float(v.float().mean())
             if done.any():
-                tally["episodes"] += int(done.sum())
-                tally["successes"] += int(res.success.sum())
-                tally["returns"] += float(tally["ep_return"][done].sum())
+                tally["recent"].extend(
+                    zip(res.success[done].tolist(), tally["ep_return"][done].tolist(), strict=True)
+                )
                 tally["ep_return"][done] = 0.0
             tally["steps"] += 1
             obs = res.privileged
@@ -319,8 +322,8 @@ class TeacherRun:
 
             bar = tqdm(total=cfg.total_steps, initial=self.step, unit="step", dynamic_ncols=True)
         obs = self.sim.reset().privileged
-        tally = {"ep_return": torch.zeros(cfg.num_envs), "episodes": 0, "successes": 0}
-        tally |= {"returns": 0.0, "bonus": 0.0, "terms": {}, "steps": 0}
+        tally = {"ep_return": torch.zeros(cfg.num_envs), "recent": deque(maxlen=RECENT)}
+        tally |= {"bonus": 0.0, "terms": {}, "steps": 0}
         t_start, last_ckpt, sr = time.perf_counter(), time.perf_counter(), float("nan")
 
         def maybe_evaluate(rec: dict) -> None:
@@ -355,21 +358,19 @@ class TeacherRun:
                 self.step += per_iter
                 self.iteration += 1
                 steps = max(tally["steps"], 1)
-                train_sr = tally["successes"] / tally["episodes"] if tally["episodes"] else None
+                # Training figures over the last `RECENT` finished episodes: per iteration only
+                # a handful end (or, with synchronised starts, none), far too few to read.
+                recent = tally["recent"]
+                train_sr = sum(ok for ok, _ in recent) / len(recent) if recent else None
                 rec |= {
                     "train_success": train_sr,
-                    "episode_return": tally["returns"] / tally["episodes"]
-                    if tally["episodes"]
-                    else None,
+                    "episode_return": sum(r for _, r in recent) / len(recent) if recent else None,
                     "bonus/total": tally["bonus"] / steps,
                     **{f"bonus/{k}": v / steps for k, v in tally["terms"].items()},
                     "steps_per_s": per_iter / (t2 - t0),
                     "rollout_s": t1 - t0,
                     "update_s": t2 - t1,
                 }
-                if train_sr is not None:
-                    tally["episodes"] = tally["successes"] = 0
-                    tally["returns"] = 0.0
                 tally["bonus"], tally["terms"], tally["steps"] = 0.0, {}, 0
                 maybe_evaluate(rec)
                 log.add({"step": self.step, "iteration": self.iteration, **rec})
