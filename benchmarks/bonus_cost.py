@@ -3,7 +3,8 @@
 On `retrieval` at N = 64 (the issue's setting): per control step, the time of
 `BatchedSim.step` and of `ContactExplorer.compute` on that step's explore group, interleaved
 so both see the same machine load; plus the hash training of `update()` spread over the
-16 steps of a rollout. Torch runs on one thread here, as in the runner's rollouts.
+16 steps of a rollout. As in the runner: the step with --threads torch threads, the bonus
+with one (its small tensors run faster so).
 Target: compute / step <= 0.15.
 """
 
@@ -31,7 +32,6 @@ def main() -> None:
     ap.add_argument("--methods", nargs="+", default=["contact_explorer", "single_state"])
     ap.add_argument("--out", default="data/benchmarks/bonus_cost.json")
     args = ap.parse_args()
-    torch.set_num_threads(1)
     results = {}
     for method in args.methods:
         sim = BatchedSim(args.task, num_envs=args.num_envs, seed=0, threads=args.threads)
@@ -41,9 +41,11 @@ def main() -> None:
         t_step, t_bonus, t_update = [], [], []
         for k in range(args.steps + 4):
             a = torch.rand(args.num_envs, sim.task.action_dim, generator=gen) * 2 - 1
+            torch.set_num_threads(args.threads)
             t0 = time.perf_counter()
             res = sim.step(a)
             t1 = time.perf_counter()
+            torch.set_num_threads(1)
             bonus.compute(res.explore, res.terminated | res.truncated, res.privileged, a)
             t2 = time.perf_counter()
             if k >= 4:

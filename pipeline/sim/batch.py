@@ -81,7 +81,7 @@ class BatchedSim:
         seed: int = 0,
         threads: int | None = None,
         domain_randomization: bool | None = None,
-        torch_threads: int = 1,
+        torch_threads: int | None = None,
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -90,8 +90,9 @@ class BatchedSim:
         self.cfg = self.task.cfg
         self.dr = self.cfg.dr.enabled if domain_randomization is None else domain_randomization
         self.threads = max(1, min(threads or 2, n))
-        # The per-step tensors are small: one torch thread runs them faster than two (the
-        # keypoint-surface product: 0.24 ms against 0.77 ms) and leaves the cores to physics.
+        # Torch threads for the per-step tensor work (None: leave torch's setting). Measured on
+        # an idle 2-core machine, 2 beat 1 (retrieval 5100 against 4600 steps/s); on a loaded
+        # one (another job on the cores) 1 wins, as thread wake-ups then wait for a core.
         self.torch_threads = torch_threads
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         self._all_ids = list(range(n))
@@ -299,6 +300,8 @@ class BatchedSim:
         The observations returned for a finished copy are those of its new episode; its reward,
         success and done flags belong to the step that ended the old one.
         """
+        if self.torch_threads is None:
+            return self._step(action)
         prev = torch.get_num_threads()
         torch.set_num_threads(self.torch_threads)
         try:

@@ -281,11 +281,14 @@ class TeacherRun:
     def rollout(self, obs: torch.Tensor, tally: dict) -> torch.Tensor:
         """Fill the PPO buffer; returns the observation after the last step."""
         ppo, w, gamma = self.ppo, self.cfg.bonus_weight, self.cfg.ppo.gamma
+        threads = max(1, self.cfg.threads)
         for _ in range(self.cfg.ppo.rollout_steps):
             action, logp, value, mu = ppo.act(obs)
             res = self.sim.step(action.clamp(-1.0, 1.0))
             done = res.terminated | res.truncated
+            torch.set_num_threads(1)  # the bonus's small tensors: one thread is faster
             bonus, terms = self.bonus.compute(res.explore, done, obs, action.clamp(-1.0, 1.0))
+            torch.set_num_threads(threads)
             reward = res.reward + w * bonus
             if self.cfg.ppo.bootstrap_truncated:
                 reward = reward + gamma * value * (res.truncated & ~res.terminated)
@@ -348,7 +351,7 @@ class TeacherRun:
             while self.step < cfg.total_steps:
                 rec: dict[str, Any] = {}
                 t0 = time.perf_counter()
-                torch.set_num_threads(1)  # small per-step tensors: one thread is faster
+                torch.set_num_threads(max(1, cfg.threads))
                 obs = self.rollout(obs, tally)
                 t1 = time.perf_counter()
                 torch.set_num_threads(max(1, cfg.threads))
