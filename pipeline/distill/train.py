@@ -59,6 +59,9 @@ class DistillConfig:
     student: Path | None = None
     teacher: Path | None = None  # default: the teacher the dataset was collected with
     resume: bool = False
+    dagger_rounds: int = 0  # after BC: the student acts, the teacher labels, retrain on both
+    dagger_episodes: int = 16  # student episodes per DAgger round
+    dagger_epochs: int = 3  # fine-tuning epochs per round
     threads: int = 2
     progress: bool = True
 
@@ -138,10 +141,11 @@ def augment(points: torch.Tensor, cfg: DistillConfig, gen: torch.Generator) -> t
     return out
 
 
-def _batches(ds, indices: np.ndarray, batch_size: int):
-    """Stacked (points (B, H, P, 4), proprio (B, H, J), action (B, A)) from LeRobot items."""
-    for i in range(0, len(indices), batch_size):
-        items = [ds[int(j)] for j in indices[i : i + batch_size]]
+def _batches(sources: list, pairs: np.ndarray, batch_size: int):
+    """Stacked (points (B, H, P, 4), proprio (B, H, J), action (B, A)) from LeRobot items;
+    pairs (K, 2) name (source dataset, frame index)."""
+    for i in range(0, len(pairs), batch_size):
+        items = [sources[int(d)][int(j)] for d, j in pairs[i : i + batch_size]]
         yield (
             torch.stack([it["observation.point_cloud"] for it in items]).float(),
             torch.stack([it["observation.state"] for it in items]).float(),
@@ -168,8 +172,15 @@ def _plot(records: list[dict], path: Path) -> None:
     tmp.replace(path)
 
 
-def train_student(cfg: DistillConfig) -> dict[str, Any]:
-    """Fit the student; returns the summary (losses, paths)."""
+def train_student(
+    cfg: DistillConfig, extra: tuple[Path, ...] = (), start_from: Student | None = None
+) -> dict[str, Any]:
+    """Fit the student; returns the summary (losses, paths).
+
+    `extra` datasets (DAgger's teacher-labelled student rollouts) join the training split
+    whole; validation stays on the collected dataset's held-out episodes. `start_from`
+    fine-tunes a student (and its normalisation) instead of starting afresh.
+    """
     root = Path(cfg.dataset) if cfg.dataset is not None else latest_dataset()
     task, _ = dataset_task(root)
     out = Path(cfg.out) if cfg.out is not None else Path("data/students") / task
@@ -190,12 +201,27 @@ def train_student(cfg: DistillConfig) -> dict[str, Any]:
     ep_index = np.asarray(plain.hf_dataset["episode_index"]).reshape(-1)
     train_idx = np.flatnonzero(np.isin(ep_index, train_eps))
     val_idx = np.flatnonzero(np.isin(ep_index, val_eps))
+    sources = [ds] + [load_dataset(x, history=student_cfg.history) for x in extra]
+    for x in sources[1:]:
+        check_features(x, student_cfg)
+    train_pairs = np.concatenate(
+        [np.stack([np.zeros_like(train_idx), train_idx], 1)]
+        + [
+            np.stack([np.full(len(x), k + 1), np.arange(len(x))], 1)
+            for k, x in enumerate(sources[1:])
+        ]
+    )
+    val_pairs = np.stack([np.zeros_like(val_idx), val_idx], 1)
     model = Student(student_cfg)
     model.set_normalization(normalization(plain))
+    if start_from is not None:
+        model.load_state_dict(start_from.state_dict())
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start_epoch, best, records = 0, math.inf, []
     last = out / "last.safetensors"
-    if cfg.resume:
+    if start_from is not None:
+        pass  # a DAgger round continues the run in the same folder
+    elif cfg.resume:
         tensors, meta = load_checkpoint(last)
         load_state(model, tensors, "student")
         load_optimizer(opt, tensors, meta["opt"], "opt")
@@ -205,7 +231,7 @@ def train_student(cfg: DistillConfig) -> dict[str, Any]:
     elif last.exists():
         raise FileExistsError(f"{out} already holds a student; pass --resume or another --out")
     gen = torch.Generator().manual_seed(cfg.seed)
-    steps_per_epoch = math.ceil(len(train_idx) / cfg.batch_size)
+    steps_per_epoch = math.ceil(len(train_pairs) / cfg.batch_size)
     if cfg.max_batches_per_epoch:
         steps_per_epoch = min(steps_per_epoch, cfg.max_batches_per_epoch)
     bar = None
@@ -218,9 +244,11 @@ def train_student(cfg: DistillConfig) -> dict[str, Any]:
     try:
         for epoch in range(start_epoch, cfg.epochs):
             model.train()
-            perm = rng.permutation(train_idx)[: steps_per_epoch * cfg.batch_size]
+            perm = train_pairs[rng.permutation(len(train_pairs))][
+                : steps_per_epoch * cfg.batch_size
+            ]
             tl, tn = 0.0, 0
-            for pts, q, act in _batches(ds, perm, cfg.batch_size):
+            for pts, q, act in _batches(sources, perm, cfg.batch_size):
                 target = (act - model.action_mean) / model.action_std
                 loss = (model(augment(pts, cfg, gen), q) - target).abs().mean()
                 opt.zero_grad()
@@ -237,7 +265,7 @@ def train_student(cfg: DistillConfig) -> dict[str, Any]:
             model.eval()
             vl, vn = 0.0, 0
             with torch.no_grad():
-                for pts, q, act in _batches(ds, val_idx, cfg.batch_size):
+                for pts, q, act in _batches(sources, val_pairs, cfg.batch_size):
                     target = (act - model.action_mean) / model.action_std
                     vl += float((model(pts, q) - target).abs().mean()) * len(act)
                     vn += len(act)
@@ -293,6 +321,27 @@ def run_distill(cfg: DistillConfig) -> dict[str, Any]:
             f"{summary['last']['epoch']} epochs, {summary['samples_per_s']:.0f} samples/s"
         )
     student_path = Path(cfg.student) if cfg.student is not None else out / "student.safetensors"
+    if cfg.dagger_rounds and not cfg.eval_only:
+        from pipeline.distill.evaluate import dagger_round
+
+        teacher_path = Path(cfg.teacher) if cfg.teacher is not None else Path(teacher or "")
+        extra: list[Path] = []
+        for r in range(cfg.dagger_rounds):
+            student, _ = load_student(student_path)
+            root_r = out / "dagger" / f"round{r + 1}"
+            info = dagger_round(
+                task, teacher_path, student, root_r, episodes=cfg.dagger_episodes,
+                num_envs=cfg.eval_envs, seed=20_000 + 101 * r + cfg.seed, threads=cfg.threads,
+            )  # fmt: skip
+            extra.append(root_r)
+            ft = DistillConfig(**{**vars(cfg), "dataset": root, "epochs": cfg.dagger_epochs})
+            fit = train_student(ft, extra=tuple(extra), start_from=student)
+            summary.setdefault("dagger", []).append({**info, "best_val_l1": fit["best_val_l1"]})
+            print(
+                f"DAgger round {r + 1}: student succeeded in {100 * info['student_success']:.0f}% "
+                f"of {info['episodes']} episodes while the teacher labelled {info['frames']} "
+                f"frames; retrained, val L1 {fit['best_val_l1']:.4f}"
+            )
     if not student_path.is_file():
         raise CheckpointError(f"no student at {student_path}; train one first (drop --eval-only)")
     if cfg.eval_episodes > 0:

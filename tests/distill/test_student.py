@@ -99,3 +99,20 @@ def test_cli_distill_runs_end_to_end(tiny_dataset, tmp_path, capsys):
             "--eval-episodes", "2", "--eval-envs", "2", "--no-progress", "--threads", "1",
         ]
     )  # fmt: skip
+
+
+def test_dagger_round_labels_student_rollouts_and_retrains(tiny_dataset, tmp_path, capsys):
+    from pipeline.distill.train import run_distill
+
+    out = tmp_path / "student"
+    cfg = DistillConfig(
+        dataset=tiny_dataset, out=out, epochs=1, dagger_rounds=1, dagger_episodes=2,
+        dagger_epochs=1, eval_envs=2, eval_episodes=0, progress=False, threads=1,
+    )  # fmt: skip
+    summary = run_distill(cfg)
+    (round1,) = summary["dagger"]
+    assert round1["episodes"] == 2 and round1["frames"] > 0
+    labelled = load_dataset(out / "dagger" / "round1")
+    assert labelled.num_episodes == 2 and labelled.num_frames == round1["frames"]
+    assert tuple(labelled[0]["action"].shape) == (22,)
+    assert "DAgger round 1" in capsys.readouterr().out
