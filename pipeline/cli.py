@@ -74,5 +74,24 @@ def main(argv: list[str] | None = None) -> None:
     )
 
 
+def entry() -> None:
+    """The console script: user errors (bad names, missing or corrupt files, a used output
+    folder) end with one line on stderr and exit status 2, not a traceback. Set
+    PIPELINE_DEBUG=1 for the traceback."""
+    import os
+    import sys
+
+    from pipeline.distill.dataset import DatasetError
+    from pipeline.teacher.checkpoint import CheckpointError
+
+    try:
+        main()
+    except (ValueError, FileExistsError, FileNotFoundError, CheckpointError, DatasetError) as e:
+        if os.environ.get("PIPELINE_DEBUG"):
+            raise
+        print(f"pipeline: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
 if __name__ == "__main__":
-    main()
+    entry()

@@ -26,6 +26,18 @@ def test_sim_demo_tiny_run_writes_summary(tmp_path, capsys):
     assert "summary:" in out and str(tmp_path) in out
 
 
+def test_console_script_reports_user_errors_in_one_line(tmp_path):
+    res = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", "teacher", "--task", "nope", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 2
+    assert res.stderr.strip() == (
+        "pipeline: error: unknown task 'nope'; registered tasks: box_push, retrieval, singulation"
+    )
+
+
 def test_sim_demo_rejects_an_unknown_task(tmp_path):
     with pytest.raises(ValueError, match="registered tasks"):
         main(["sim-demo", "--task", "nope", "--out", str(tmp_path)])
