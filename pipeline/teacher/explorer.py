@@ -337,15 +337,10 @@ class ContactExplorer(torch.nn.Module):
         terms: dict[str, torch.Tensor] = {"contact_rate": contact.float().mean(1)}
         reward = torch.zeros(n)
         rows = torch.arange(n)
-        per_finger = cfg.max_scope == "cluster_finger"
         if cfg.use_contact:
             c_now = self.counts[s[:, None], torch.arange(f)[None], k_f]  # (N, F)
             score_f = contact.float() * self.g(c_now).float() / f  # summed: S_contact
-            if per_finger:
-                r_c, self.best_contact[rows, s] = progress(score_f, self.best_contact[rows, s])
-                r_c = r_c.sum(1)
-            else:
-                r_c, self.best_contact = progress(score_f.sum(1), self.best_contact)
+            r_c = self._shaped("best_contact", score_f, rows, s)
             terms["contact_score"] = score_f.sum(1)
             terms["contact_reward"] = cfg.alpha * r_c
             reward = reward + cfg.alpha * r_c
@@ -353,11 +348,7 @@ class ContactExplorer(torch.nn.Module):
             kp = local["keypoints"].gather(1, l_f[..., None].expand(n, f, 3))
             kpn = local["keypoint_normals"].gather(1, l_f[..., None].expand(n, f, 3))
             phi = self.energy(s, kp, kpn, scale, local.get("obstacles"))
-            if per_finger:
-                r_e, self.best_energy[rows, s] = progress(phi / f, self.best_energy[rows, s])
-                r_e = r_e.sum(1)
-            else:
-                r_e, self.best_energy = progress(phi.mean(1), self.best_energy)
+            r_e = self._shaped("best_energy", phi / f, rows, s)
             terms["energy_score"] = phi.mean(1)
             terms["energy_reward"] = cfg.beta * r_e
             reward = reward + cfg.beta * r_e
@@ -365,6 +356,17 @@ class ContactExplorer(torch.nn.Module):
         self._stats.setdefault("finger_contact", []).append(contact.float().mean(0))
         self._stats.setdefault("clusters", []).append(s)
         return reward, terms
+
+    def _shaped(self, best: str, score_f: torch.Tensor, rows, s) -> torch.Tensor:
+        """(N,) progress reward [S - S_max]_+ of per-finger scores (N, F) (each already / F),
+        updating the maxima in buffer `best`: one per episode (paper: S = sum over fingers)
+        or one per (copy, cluster, finger) (`max_scope="cluster_finger"`, authors' code)."""
+        if self.cfg.max_scope == "cluster_finger":
+            gain, getattr(self, best)[rows, s] = progress(score_f, getattr(self, best)[rows, s])
+            return gain.sum(1)
+        gain, new = progress(score_f.sum(1), getattr(self, best))
+        setattr(self, best, new)
+        return gain
 
     def reset_episodes(self, done: torch.Tensor) -> None:
         """Restart the episodic maxima of the copies in `done` (N,) bool."""

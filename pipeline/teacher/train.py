@@ -351,10 +351,9 @@ class TeacherRun:
             while self.step < cfg.total_steps:
                 rec: dict[str, Any] = {}
                 t0 = time.perf_counter()
-                torch.set_num_threads(max(1, cfg.threads))
+                torch.set_num_threads(max(1, cfg.threads))  # the rollout sets 1 for the bonus
                 obs = self.rollout(obs, tally)
                 t1 = time.perf_counter()
-                torch.set_num_threads(max(1, cfg.threads))
                 rec |= {f"ppo/{k}": v for k, v in self.ppo.update(obs).items()}
                 rec |= {f"bonus_update/{k}": v for k, v in self.bonus.update().items()}
                 t2 = time.perf_counter()
