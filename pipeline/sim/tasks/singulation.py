@@ -27,7 +27,10 @@ class SingulationConfig(HandArmConfig):
     book_gap: float = 0.001  # m between neighbouring books: packed, but not in contact
     num_books: int = 5
     shelf_height: float = 0.10  # shelf top surface z (m)
-    shelf_x: tuple[float, float] = (0.46, 0.78)  # front and back edge of the shelf board
+    # Front and back edge of the shelf board: close enough that the downward-pointing hand can
+    # reach over the books (at x 0.46-0.78 the top of the row was out of the arm's reach).
+    shelf_x: tuple[float, float] = (0.36, 0.68)
+    shelf_friction: float = 1.0  # sliding friction of the shelf (MuJoCo takes the pair's max)
     row_y_range: float = 0.10  # the row's centre is uniform in [-r, r] along the shelf edge
     pull_distance: float = 0.15  # goal: target moved this far towards the robot (-x)
     book_mass: float = 0.2  # kg
@@ -55,6 +58,7 @@ class Singulation(HandArmTask):
             contype=SCENE_BIT,
             conaffinity=SCENE_BIT | ROBOT_BIT,
             rgba=[0.6, 0.45, 0.3, 1],
+            friction=[cfg.shelf_friction, 0.005, 0.0001],
         )
         spec.worldbody.add_geom(
             name="shelf",
