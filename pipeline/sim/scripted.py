@@ -63,3 +63,60 @@ def approach_actions(
         acts[i, :3] = np.clip(gain * err / cfg.pos_scale, -1, 1)
         acts[i, 6:] = np.clip((hand_q - hand_now[i]) / cfg.hand_scale, -1, 1)
     return torch.as_tensor(acts, dtype=torch.float32)
+
+
+class PressAndDrag:
+    """A scripted singulation solution: a fingertip onto the book's top, press, drag it out.
+
+    It exists to show that the task is solvable with this robot and scene (a test keeps it
+    so): rise, move over the top face near its front edge, descend until the fingertip has
+    pressed for a few steps, then pull towards the robot while pressing down. One instance per
+    batch; it keeps each copy's phase and restarts a copy when its episode starts again.
+    """
+
+    def __init__(
+        self,
+        sim: BatchedSim,
+        gain: float = 0.7,
+        press: float = 0.01,
+        curl: float = 0.3,
+        keypoint: str = "rh_middle_distal_kp",
+    ):
+        task = sim.task
+        if not isinstance(task, Singulation):
+            raise TypeError(f"press-and-drag is written for singulation, not {task.name}")
+        self.sim, self.gain, self.press = sim, gain, press
+        self.kp = task.hand_names.keypoint_sites.index(keypoint)
+        self.half = np.asarray(task.target_shape.size) / 2
+        self.hand = np.zeros(16)
+        self.hand[[1, 5, 9]] = curl  # MCP flexion of index, middle, ring
+        self.phase = np.zeros(sim.num_envs, dtype=int)
+        self.pressed = np.zeros(sim.num_envs, dtype=int)
+
+    def __call__(self) -> torch.Tensor:
+        sim, cfg = self.sim, self.sim.task.cfg.action
+        restarted = sim.steps.numpy() == 0
+        self.phase[restarted], self.pressed[restarted] = 0, 0
+        ex = sim.explore
+        obj = ex["object_pose"].double().numpy()[:, :3]
+        kps = ex["keypoints"].double().numpy()[:, self.kp]
+        hand_now = sim._obs["reads"]["hand_q"].double().numpy()
+        acts = np.zeros((sim.num_envs, sim.task.action_dim))
+        for i in range(sim.num_envs):
+            top = obj[i] + np.array([-0.02, 0.0, self.half[2]])  # just behind the front edge
+            if self.phase[i] == 0:  # over the top face, coming from above
+                target = top + np.array([0.0, 0.0, 0.04])
+                if kps[i, 2] < top[2] + 0.03:
+                    target = np.array([kps[i, 0], kps[i, 1], top[2] + 0.06])
+                if np.linalg.norm(kps[i] - top - [0.0, 0.0, 0.04]) < 0.01:
+                    self.phase[i] = 1
+            elif self.phase[i] == 1:  # down onto the top face
+                target = top - np.array([0.0, 0.0, self.press])
+                self.pressed[i] += 1
+                if kps[i, 2] < top[2] + 0.003 or self.pressed[i] > 12:
+                    self.phase[i] = 2
+            else:  # pull towards the robot, pressing down
+                target = kps[i] + np.array([-0.03, 0.0, -self.press])
+            acts[i, :3] = np.clip(self.gain * (target - kps[i]) / cfg.pos_scale, -1, 1)
+            acts[i, 6:] = np.clip((self.hand - hand_now[i]) / cfg.hand_scale, -1, 1)
+        return torch.as_tensor(acts, dtype=torch.float32)

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from pipeline.sim.batch import BatchedSim
-from pipeline.sim.scripted import approach_actions
+from pipeline.sim.scripted import PressAndDrag, approach_actions
 from pipeline.sim.tasks import TASKS, get_task_class, make_task
 from pipeline.sim.tasks.base import RewardState, TaskConfig, reward_terms
 
@@ -234,3 +234,17 @@ def test_observations_after_auto_reset_match_a_full_recompute():
     sim._observe()
     for k, v in partial.items():
         assert torch.allclose(v, sim._obs[k], atol=1e-6), k
+
+
+def test_singulation_is_solvable_by_a_scripted_press_and_drag():
+    # Guards the scene against changes that put the books out of the robot's reach (the
+    # first shelf placement did: no policy could have succeeded).
+    sim = BatchedSim("singulation", num_envs=6, seed=1, threads=2)
+    sim.reset()
+    policy = PressAndDrag(sim)
+    succeeded = torch.zeros(6, dtype=torch.bool)
+    for _ in range(sim.cfg.episode_steps):
+        res = sim.step(policy())
+        succeeded |= res.success
+    assert succeeded.float().mean() >= 0.5, f"only {int(succeeded.sum())} of 6 pulled out"
+    sim.close()
