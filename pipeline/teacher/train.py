@@ -6,7 +6,8 @@ Writes under <out>/<task>/<method>/seed<k>/:
     tb/                  the same scalars as TensorBoard events
     learning_curve.png   evaluation and training success, return and bonus terms
     last.safetensors     policy, normalisers, optimiser, bonus state (atomic, resumable)
-    best.safetensors     the policy of the best evaluation
+    best.safetensors     the policy of the best evaluation (policy and normalisers only: ~2 MB,
+                         what collection and evaluation load; small enough to commit)
     summary.json         best success rate, success at 40% of training, steps to 70%
 """
 
@@ -258,8 +259,12 @@ class TeacherRun:
         )
         return tensors, meta
 
-    def save(self, path: Path) -> None:
-        save_checkpoint(path, *self.state())
+    def save(self, path: Path, policy_only: bool = False) -> None:
+        tensors, meta = self.state()
+        if policy_only:  # no optimiser, bonus or RNG state: a policy to run, not to resume
+            tensors = {k: v for k, v in tensors.items() if k.startswith("policy/")}
+            meta = {k: v for k, v in meta.items() if not k.startswith("opt/")}
+        save_checkpoint(path, tensors, meta)
 
     def load(self, path: Path) -> None:
         tensors, meta = load_checkpoint(path)
@@ -339,7 +344,7 @@ class TeacherRun:
                 self.evals.append((self.step, ev["eval_success"]))
                 if ev["eval_success"] > self.best:
                     self.best = ev["eval_success"]
-                    self.save(self.dir / "best.safetensors")
+                    self.save(self.dir / "best.safetensors", policy_only=True)
                 while next_eval <= self.step:
                     next_eval += eval_every
 

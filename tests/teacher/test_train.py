@@ -6,10 +6,11 @@ import pytest
 import torch
 
 from pipeline.cli import main
+from pipeline.sim.tasks import make_task
 from pipeline.teacher.bonuses import METHODS
-from pipeline.teacher.checkpoint import CheckpointError
+from pipeline.teacher.checkpoint import CheckpointError, load_checkpoint
 from pipeline.teacher.ppo import PPOConfig
-from pipeline.teacher.train import TeacherConfig, TeacherRun, paper_figures
+from pipeline.teacher.train import TeacherConfig, TeacherRun, load_teacher, paper_figures
 
 TINY = dict(task="box_push", num_envs=4, eval_envs=2, threads=1, progress=False)
 SMALL_PPO = PPOConfig(hidden=(32, 32), epochs=1, minibatches=1)
@@ -39,6 +40,13 @@ def test_cli_teacher_runs_end_to_end(tmp_path, capsys):
     assert "best success" in out and str(d / "learning_curve.png") in out
     summary = json.loads((d / "summary.json").read_text())
     assert summary["steps"] == 128 and [s for s, _ in summary["evals"]] == [0, 64, 128]
+    # best.safetensors holds the policy only (what collection loads), last everything.
+    best, meta = load_checkpoint(d / "best.safetensors")
+    assert best and all(k.startswith("policy/") for k in best)
+    assert not any(k.startswith("opt/") for k in meta)
+    model, _ = load_teacher(d / "best.safetensors", task="box_push")
+    assert model.obs_dim == make_task("box_push").privileged_dim
+    assert any(k.startswith("bonus/") for k in load_checkpoint(d / "last.safetensors")[0])
 
 
 @pytest.mark.parametrize("method", sorted(METHODS))
