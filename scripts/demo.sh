@@ -1,15 +1,54 @@
 #!/usr/bin/env bash
-# `make demo`: the stages that run on defaults today, each printing its outputs.
-#   1. the simulation demo of the default task (a picture and a summary);
-#   2. a short ContactExplorer teacher run on it (curves, checkpoint, the paper's figures),
-#      resumed rather than restarted when run again.
-# The rest of the chain (collect -> distill -> deploy --dry-run) needs a teacher that succeeds
-# on the default task, which 2 CPU cores do not train in a demo's time; see the README.
+# `make demo`: the whole chain on the default task (singulation), each stage printing its outputs.
+#   1. sim-demo   a picture and a summary of the scene;
+#   2. teacher    a short ContactExplorer run, to show the stage (curves, checkpoint, the
+#                 paper's figures); resumed rather than restarted when run again;
+#   3. collect    successful rollouts of a teacher that succeeds, with domain randomisation and
+#                 the two simulated depth cameras, into a LeRobot dataset;
+#   4. distill    a PointNet student on that dataset, then closed-loop evaluation of teacher and
+#                 student on the same seeded episodes through the simulated cameras;
+#   5. deploy     the 10 Hz loop against the real-time simulated rig, recorded to a ROS 2 bag.
+# A teacher that succeeds takes far longer to train on 2 cores than a demo lasts, so stage 3
+# starts from the committed one (data/checkpoints/, made by `pipeline teacher`; its README says
+# how). Every stage writes under data/demo/ and a second `make demo` resumes or reuses them.
+# Sizes: DEMO_TEACHER_STEPS, DEMO_EPISODES, DEMO_EPOCHS, DEMO_EVAL_EPISODES; DEMO_TEACHER=PATH
+# collects from another teacher checkpoint.
 set -euo pipefail
 PIPELINE=.venv/bin/pipeline
+TASK=singulation
 STEPS=${DEMO_TEACHER_STEPS:-60000}
-OUT=data/demo/teachers
+EPISODES=${DEMO_EPISODES:-60}
+EPOCHS=${DEMO_EPOCHS:-15}
+EVAL_EPISODES=${DEMO_EVAL_EPISODES:-16}
+OUT=data/demo
+TEACHER=${DEMO_TEACHER:-data/checkpoints/${TASK}_teacher.safetensors}
+STUDENTS=$OUT/students
+
+stage() { printf '\n== %s (%s)\n' "$1" "$(date +%H:%M:%S)"; }
+
+stage "1/5 simulation demo"
 "$PIPELINE" sim-demo
+
+stage "2/5 teacher: a short ContactExplorer run ($STEPS steps)"
 RESUME=()
-if [[ -f "$OUT/singulation/contact_explorer/seed0/last.safetensors" ]]; then RESUME=(--resume); fi
-"$PIPELINE" teacher --total-steps "$STEPS" --out "$OUT" "${RESUME[@]}"
+if [[ -f "$OUT/teachers/$TASK/contact_explorer/seed0/last.safetensors" ]]; then RESUME=(--resume); fi
+"$PIPELINE" teacher --task "$TASK" --total-steps "$STEPS" --out "$OUT/teachers" "${RESUME[@]}"
+
+if [[ ! -f "$TEACHER" ]]; then
+  echo "no teacher checkpoint at $TEACHER: train one (see data/checkpoints/README.md) or set DEMO_TEACHER" >&2
+  exit 2
+fi
+
+stage "3/5 collect: $EPISODES successful episodes from $TEACHER"
+"$PIPELINE" collect --task "$TASK" --teacher "$TEACHER" --episodes "$EPISODES" \
+  --out "$OUT/datasets/$TASK"
+
+stage "4/5 distill: PointNet student ($EPOCHS epochs), closed-loop evaluation"
+RESUME=()
+if [[ -f "$STUDENTS/$TASK/last.safetensors" ]]; then RESUME=(--resume); fi
+"$PIPELINE" distill --dataset "$OUT/datasets/$TASK" --teacher "$TEACHER" \
+  --out "$STUDENTS/$TASK" --epochs "$EPOCHS" --eval-episodes "$EVAL_EPISODES" "${RESUME[@]}"
+
+stage "5/5 deploy --dry-run: the student on the simulated rig"
+"$PIPELINE" deploy --dry-run --task "$TASK" --students-root "$STUDENTS"
+stage "done"

@@ -20,6 +20,7 @@ from typing import Literal
 
 import torch
 
+from pipeline.sim.tasks.base import quat_to_mat
 from pipeline.teacher.state_hash import StateHash, StateHashConfig
 
 
@@ -86,6 +87,17 @@ def to_box_frames(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
     """(N, B, Q, 3) points (N, Q, 3) in the frame of each box (N, B, 15) of their copy."""
     rot = boxes[..., 6:15].reshape(*boxes.shape[:-1], 3, 3)
     return torch.matmul(points[:, None] - boxes[..., None, :3], rot)  # row form R^T (p - c)
+
+
+def points_in_box_frames(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    """(N, Q, B, 3): the same as `to_box_frames` with the box axis after the point axis, as one
+    (N, Q, 3) x (N, 3, 3B) product (R^T (p - c) = p R - c R in row form); several times faster
+    on a CPU than the broadcast subtraction and small batched matmuls."""
+    n, b = boxes.shape[:2]
+    rot = boxes[..., 6:15].reshape(n, b, 3, 3)
+    rows = rot.permute(0, 2, 1, 3).reshape(n, 3, b * 3)  # [R_1 | R_2 | ...] per copy
+    offset = torch.matmul(boxes[..., None, :3], rot).reshape(n, 1, b * 3)  # c_b R_b
+    return (torch.bmm(points, rows) - offset).reshape(n, points.shape[1], b, 3)
 
 
 def slab_hits(o: torch.Tensor, e: torch.Tensor, half: torch.Tensor, eps: float = 1e-4):
@@ -163,6 +175,7 @@ class ContactExplorer(torch.nn.Module):
             StateHash(2 * 3 * len(idx), cfg.hash, seed=seed) if cfg.state_conditioned else None
         )
         self._stats: dict[str, list[torch.Tensor]] = {}
+        self._goal_cache: tuple[torch.Tensor | None, torch.Tensor | None] = (None, None)
 
     # ----- pieces, each testable on hand-made inputs ------------------------------------------
     def object_state(
@@ -170,15 +183,20 @@ class ContactExplorer(torch.nn.Module):
     ) -> torch.Tensor:
         """(N, 2*P*3) [current, goal] object point clouds: canonical points moved by each pose
         (`object_rot` (N, 3, 3), when given, saves converting the current quaternion)."""
-        from pipeline.sim.tasks.base import quat_to_mat
+        rot = quat_to_mat(object_pose[:, 3:]) if object_rot is None else object_rot
+        current = torch.matmul(rot, self.state_local.T).transpose(1, 2) + object_pose[:, None, :3]
+        return torch.cat([current, self._goal_cloud(goal_pose)], dim=1).reshape(
+            object_pose.shape[0], -1
+        )
 
-        rots = (quat_to_mat(object_pose[:, 3:]) if object_rot is None else object_rot,
-                quat_to_mat(goal_pose[:, 3:]))  # fmt: skip
-        pts = [
-            torch.matmul(rot, self.state_local.T).transpose(1, 2) + pose[:, None, :3]
-            for rot, pose in zip(rots, (object_pose, goal_pose), strict=True)
-        ]
-        return torch.cat(pts, dim=1).reshape(object_pose.shape[0], -1)
+    def _goal_cloud(self, goal_pose: torch.Tensor) -> torch.Tensor:
+        """(N, P, 3) goal clouds; goals change only at resets, so the last ones are reused."""
+        key, cloud = self._goal_cache
+        if key is None or key.shape != goal_pose.shape or not torch.equal(key, goal_pose):
+            rot = quat_to_mat(goal_pose[:, 3:])
+            cloud = torch.matmul(rot, self.state_local.T).transpose(1, 2) + goal_pose[:, None, :3]
+            self._goal_cache = (goal_pose.clone(), cloud)
+        return cloud
 
     def clusters(self, object_pose: torch.Tensor, goal_pose: torch.Tensor) -> torch.Tensor:
         """(N,) state cluster of each copy (all 0 for the single-state ablation)."""
@@ -267,12 +285,14 @@ class ContactExplorer(torch.nn.Module):
         # Each end in every box frame once per copy, then one gather per tested term.
         n, f, q = w.shape
         b = obstacles.shape[1]
-        o = to_box_frames(kp, obstacles).transpose(1, 2).reshape(n * f, b, 3)
-        e = to_box_frames(ends, obstacles).transpose(1, 2).reshape(n * q, b, 3)
+        if ends.shape[0] != n:
+            ends = ends.expand(n, -1, -1)
+        o = points_in_box_frames(kp, obstacles).reshape(n * f, b, 3)
+        e = points_in_box_frames(ends.contiguous(), obstacles).reshape(n * q, b, 3)
         hit = slab_hits(
             o.index_select(0, ni * f + fi),
             e.index_select(0, ni * q + qi),
-            obstacles[..., 3:6].index_select(0, ni),
+            obstacles[..., 3:6].contiguous().index_select(0, ni),
         )
         w = w.clone()
         w[ni[hit], fi[hit], qi[hit]] = 0.0

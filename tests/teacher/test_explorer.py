@@ -6,11 +6,14 @@ import pytest
 import torch
 
 import pipeline  # noqa: F401  (configures OpenMP before torch loads)
+from pipeline.sim.tasks.base import quat_to_mat
 from pipeline.teacher.explorer import (
     ContactExplorer,
     ContactExplorerConfig,
     ExploreContext,
+    points_in_box_frames,
     segments_hit_boxes,
+    to_box_frames,
 )
 from pipeline.teacher.state_hash import StateHash, StateHashConfig
 
@@ -248,3 +251,14 @@ def test_diagnostics_report_coverage_clusters_and_finger_rates():
     assert d["coverage"] == pytest.approx(1 / (32 * 2 * 2))
     assert d["clusters_in_use"] >= 1
     assert d["contact_rate_finger0"] == 1.0 and d["contact_rate_finger1"] == 0.0
+
+
+def test_points_in_box_frames_matches_the_direct_transform():
+    gen = torch.Generator().manual_seed(3)
+    n, b, q = 3, 4, 5
+    quat = torch.nn.functional.normalize(torch.randn(n, b, 4, generator=gen), dim=-1)
+    rot = quat_to_mat(quat).reshape(n, b, 9)
+    boxes = torch.cat([torch.randn(n, b, 3, generator=gen), torch.rand(n, b, 3), rot], -1)
+    pts = torch.randn(n, q, 3, generator=gen)
+    want = to_box_frames(pts, boxes).transpose(1, 2)  # (N, Q, B, 3)
+    assert torch.allclose(points_in_box_frames(pts, boxes), want, atol=1e-6)
