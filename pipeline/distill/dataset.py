@@ -100,6 +100,9 @@ class EpisodeWriter:
         )
         self.meta = meta
         self.pending: list[dict[str, np.ndarray]] = []
+        import datasets
+
+        datasets.disable_progress_bars()  # one "Map" bar per saved episode; ours shows progress
         state_path = self.root / STATE_FILE
         aside = self.root.parent / f".{self.root.name}.{STATE_FILE}"
         if aside.exists():  # killed while LeRobot created the dataset: nothing was committed

@@ -378,6 +378,7 @@ class RigCalibration:
             + yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None)
         )
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; a calibration is an ordinary file
         try:
             with os.fdopen(fd, "w") as f:
                 f.write(text)
