@@ -222,6 +222,7 @@ class TeacherRun:
         self.iteration = 0
         self.evals: list[tuple[int, float]] = []
         self.best = -1.0
+        self.wall_before, self._t_start = 0.0, time.perf_counter()
         if cfg.resume:
             self.load(self.ckpt)
             # Fresh episodes after a resume, seeded apart from the ones already played.
@@ -256,8 +257,14 @@ class TeacherRun:
             lr=self.ppo.lr,
             evals=self.evals,
             best=self.best,
+            wall_s=self.wall_s,
         )
         return tensors, meta
+
+    @property
+    def wall_s(self) -> float:
+        """Seconds of training so far, summed over the processes a resumed run ran in."""
+        return self.wall_before + time.perf_counter() - self._t_start
 
     def save(self, path: Path, policy_only: bool = False) -> None:
         tensors, meta = self.state()
@@ -281,6 +288,7 @@ class TeacherRun:
         self.ppo.lr = float(meta["lr"])
         self.evals = [(int(s), float(sr)) for s, sr in meta["evals"]]
         self.best = float(meta["best"])
+        self.wall_before = float(meta.get("wall_s", 0.0))  # runs before this process
 
     # ----- training ---------------------------------------------------------------------------
     def rollout(self, obs: torch.Tensor, tally: dict) -> torch.Tensor:
@@ -332,7 +340,8 @@ class TeacherRun:
         obs = self.sim.reset().privileged
         tally = {"ep_return": torch.zeros(cfg.num_envs), "recent": deque(maxlen=RECENT)}
         tally |= {"bonus": 0.0, "terms": {}, "steps": 0}
-        t_start, last_ckpt, sr = time.perf_counter(), time.perf_counter(), float("nan")
+        self._t_start = time.perf_counter()
+        last_ckpt, sr = time.perf_counter(), float("nan")
 
         def maybe_evaluate(rec: dict) -> None:
             nonlocal next_eval
@@ -409,7 +418,7 @@ class TeacherRun:
             "method": cfg.method,
             "seed": cfg.seed,
             "steps": self.step,
-            "wall_s": time.perf_counter() - t_start,
+            "wall_s": self.wall_s,
             **paper_figures(self.evals, cfg.total_steps),
             "evals": self.evals,
         }

@@ -58,9 +58,10 @@ def test_every_method_trains_and_checkpoints(tmp_path, method):
 
 def test_resume_restores_counters_hash_and_normalisers_exactly(tmp_path):
     first = TeacherRun(tiny(tmp_path, total_steps=128))
-    first.run()
+    first_wall = first.run()["wall_s"]
     resumed = TeacherRun(tiny(tmp_path, total_steps=192, resume=True))
     assert resumed.step == 128 and resumed.iteration == 2
+    assert 0 < resumed.wall_before <= first_wall  # the first process's time carries over
     a, b = first.bonus.state_dict(), resumed.bonus.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert first.bonus.counts.sum() == resumed.bonus.counts.sum()
