@@ -221,6 +221,7 @@ def explore_context(sim) -> ExploreContext:
         privileged_dim=sim.task.privileged_dim,
         action_dim=sim.task.action_dim,
         kernel_scale=cfg.kernel_scale,
+        hash_bits=cfg.state_hash_bits,
     )
 
 

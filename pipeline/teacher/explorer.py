@@ -14,6 +14,7 @@ with the episodic maxima restarting at each episode's start.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Literal
@@ -64,6 +65,7 @@ class ExploreContext:
     privileged_dim: int
     action_dim: int
     kernel_scale: float = 0.03
+    hash_bits: int = 5  # H of the object-state hash when the explorer's config leaves it open
 
 
 def count_weight(c: torch.Tensor, kind: str) -> torch.Tensor:
@@ -135,7 +137,10 @@ class ContactExplorer(torch.nn.Module):
 
     def __init__(self, ctx: ExploreContext, cfg: ContactExplorerConfig | None = None, seed=0):
         super().__init__()
-        self.cfg = cfg = cfg or ContactExplorerConfig()
+        cfg = cfg or ContactExplorerConfig()
+        if cfg.hash.bits is None:  # H: the task's (paper default 5)
+            cfg = dataclasses.replace(cfg, hash=dataclasses.replace(cfg.hash, bits=ctx.hash_bits))
+        self.cfg = cfg
         self.ctx = ctx
         self.num_fingers = int(ctx.keypoint_finger.max()) + 1
         self.num_clusters = 2**cfg.hash.bits if cfg.state_conditioned else 1

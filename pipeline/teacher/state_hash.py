@@ -9,6 +9,7 @@ giving a cluster index s in [0, 2^H). Inputs are normalised with running statist
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -19,7 +20,7 @@ from torch import nn
 class StateHashConfig:
     """Autoencoder and SimHash settings."""
 
-    bits: int = 5  # H: at most 2^H clusters (paper default 5)
+    bits: int | None = None  # H: at most 2^H clusters; None: the task's (paper default 5)
     binarize_weight: float = 1.0  # lambda of Eq. 1 (paper default 1.0)
     code_dim: int = 64  # D; the authors' code uses 256 (slower on a CPU, same idea)
     hidden: int = 128  # width of the two hidden layers each side (authors: 512)
@@ -32,7 +33,7 @@ class StateHashConfig:
     #                          (the authors' implementation uses 0.3; the paper gives none)
 
     def __post_init__(self) -> None:
-        if not 1 <= self.bits <= 24:
+        if self.bits is not None and not 1 <= self.bits <= 24:
             raise ValueError(f"bits must be in [1, 24], got {self.bits}")
 
 
@@ -70,7 +71,10 @@ class StateHash(nn.Module):
 
     def __init__(self, in_dim: int, cfg: StateHashConfig | None = None, seed: int = 0):
         super().__init__()
-        self.cfg = cfg = cfg or StateHashConfig()
+        cfg = cfg or StateHashConfig()
+        if cfg.bits is None:  # left open and not resolved by the caller: the paper's 5
+            cfg = dataclasses.replace(cfg, bits=5)
+        self.cfg = cfg
         h, d = cfg.hidden, cfg.code_dim
         self.norm = RunningNorm(in_dim)
         self.encoder = nn.Sequential(

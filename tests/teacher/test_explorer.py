@@ -6,7 +6,9 @@ import pytest
 import torch
 
 import pipeline  # noqa: F401  (configures OpenMP before torch loads)
+from pipeline.sim.batch import BatchedSim
 from pipeline.sim.tasks.base import quat_to_mat
+from pipeline.teacher.bonuses import explore_context
 from pipeline.teacher.explorer import (
     ContactExplorer,
     ContactExplorerConfig,
@@ -262,3 +264,13 @@ def test_points_in_box_frames_matches_the_direct_transform():
     pts = torch.randn(n, q, 3, generator=gen)
     want = to_box_frames(pts, boxes).transpose(1, 2)  # (N, Q, B, 3)
     assert torch.allclose(points_in_box_frames(pts, boxes), want, atol=1e-6)
+
+
+def test_hash_length_is_the_tasks_unless_the_config_sets_it():
+    with BatchedSim("box_push", num_envs=2, seed=0, threads=1) as sim:
+        ctx = explore_context(sim)
+    assert ctx.hash_bits == 2
+    assert ContactExplorer(ctx).counts.shape[0] == 4  # the task's H = 2
+    cfg = ContactExplorerConfig(hash=StateHashConfig(bits=5))
+    assert ContactExplorer(ctx, cfg).counts.shape[0] == 32  # an explicit H wins
+    assert ContactExplorer(ctx, ContactExplorerConfig(state_conditioned=False)).num_clusters == 1

@@ -76,6 +76,9 @@ class TaskConfig:
     contact_force: float = 0.01  # N
     contact_distance: float = 0.005  # m, keypoint to nearest surface point
     kernel_scale: float = 0.03  # m, ContactExplorer's energy kernel delta at this task's scale
+    # ContactExplorer's hash length H (at most 2^H object-state clusters) for this task, used
+    # unless the explorer's config sets one; the paper's default is 5.
+    state_hash_bits: int = 5
     # Object surface representation (paper: M points, K regions).
     surface_points: int = 1024
     surface_regions: int = 32
