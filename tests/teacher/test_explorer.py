@@ -8,6 +8,7 @@ import torch
 import pipeline  # noqa: F401  (configures OpenMP before torch loads)
 from pipeline.sim.batch import BatchedSim
 from pipeline.sim.tasks.base import quat_to_mat
+from pipeline.sim.tasks.box_push import BoxPush, BoxPushConfig
 from pipeline.teacher.bonuses import explore_context
 from pipeline.teacher.explorer import (
     ContactExplorer,
@@ -267,7 +268,7 @@ def test_points_in_box_frames_matches_the_direct_transform():
 
 
 def test_hash_length_is_the_tasks_unless_the_config_sets_it():
-    with BatchedSim("box_push", num_envs=2, seed=0, threads=1) as sim:
+    with BatchedSim(BoxPush(BoxPushConfig(state_hash_bits=2)), num_envs=2, threads=1) as sim:
         ctx = explore_context(sim)
     assert ctx.hash_bits == 2
     assert ContactExplorer(ctx).counts.shape[0] == 4  # the task's H = 2

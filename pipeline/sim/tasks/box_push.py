@@ -44,11 +44,6 @@ class BoxPushConfig(TaskConfig):
     goal_init: float = 3.5
     contact_distance: float = 0.12  # surface points on a 2 m box are ~0.15 m apart
     kernel_scale: float = 0.6  # the hand tasks' 3 cm kernel scaled to the 2 m box
-    # At most 4 object-state clusters: the box moves along one line (the paper's figure shows
-    # two learned clusters). With H = 5 the hash used 24-32 clusters here, the counters hardly
-    # saturated, the contact bonus kept paying for any touch, and ContactExplorer fell behind
-    # the single-state ablation (34% against 65% over 3 seeds); with H = 2 seed 0 reached 100%.
-    state_hash_bits: int = 2
     start_noise: float = 0.1
 
 
