@@ -50,5 +50,6 @@ if [[ -f "$STUDENTS/$TASK/last.safetensors" ]]; then RESUME=(--resume); fi
   --out "$STUDENTS/$TASK" --epochs "$EPOCHS" --eval-episodes "$EVAL_EPISODES" "${RESUME[@]}"
 
 stage "5/5 deploy --dry-run: the student on the simulated rig"
-"$PIPELINE" deploy --dry-run --task "$TASK" --students-root "$STUDENTS"
+"$PIPELINE" deploy --dry-run --task "$TASK" --students-root "$STUDENTS" \
+  --out "$OUT/deploy/$(date +%Y%m%d-%H%M%S)"
 stage "done"

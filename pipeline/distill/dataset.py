@@ -100,9 +100,6 @@ class EpisodeWriter:
         )
         self.meta = meta
         self.pending: list[dict[str, np.ndarray]] = []
-        import datasets
-
-        datasets.disable_progress_bars()  # one "Map" bar per saved episode; ours shows progress
         state_path = self.root / STATE_FILE
         aside = self.root.parent / f".{self.root.name}.{STATE_FILE}"
         if aside.exists():  # killed while LeRobot created the dataset: nothing was committed
@@ -189,6 +186,7 @@ class EpisodeWriter:
                 use_videos=False,
             )  # fmt: skip
             os.replace(tmp_state, self.root / STATE_FILE)
+        _quiet_hf()  # again: LeRobot's create / resume turn the bars back on when they return
         for ep in self.pending:
             for i in range(len(ep["action"])):
                 frame = {k: ep[k][i] for k in self.spec.features()}
