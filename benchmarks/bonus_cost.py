@@ -3,8 +3,8 @@
 On `retrieval` at N = 64 (the issue's setting): per control step, the time of
 `BatchedSim.step` and of `ContactExplorer.compute` on that step's explore group, interleaved
 so both see the same machine load; plus the hash training of `update()` spread over the
-16 steps of a rollout. As in the runner: the step and the hash training with --threads
-torch threads, the per-step bonus with one (its small tensors run faster so).
+16 steps of a rollout. As in the runner: the step with --threads torch threads, the bonus
+and its training with one (its small tensors and networks run faster so).
 Target: compute / step <= 0.15.
 """
 
@@ -52,7 +52,6 @@ def main() -> None:
                 t_step.append(t1 - t0)
                 t_bonus.append(t2 - t1)
             if k % 16 == 15:
-                torch.set_num_threads(args.threads)  # the runner updates beside PPO's update
                 t3 = time.perf_counter()
                 bonus.update()
                 t_update.append(time.perf_counter() - t3)

@@ -316,9 +316,11 @@ def run_distill(cfg: DistillConfig) -> dict[str, Any]:
             cfg if cfg.dataset else DistillConfig(**{**vars(cfg), "dataset": root})
         )
         first, last = summary["first"]["val_l1"], summary["best_val_l1"]
+        speed = summary["samples_per_s"]
         print(
             f"distill {task}: val L1 {first:.4f} -> {last:.4f} (best) over "
-            f"{summary['last']['epoch']} epochs, {summary['samples_per_s']:.0f} samples/s"
+            f"{summary['last']['epoch']} epochs, "
+            + (f"{speed:.0f} samples/s" if speed > 0 else "all trained before (resumed)")
         )
     student_path = Path(cfg.student) if cfg.student is not None else out / "student.safetensors"
     if cfg.dagger_rounds and not cfg.eval_only:
