@@ -577,15 +577,11 @@ class ControlLoop:
             state = None if joint is None else joint.value
             return self._hold(rec, f"stale sensor: {', '.join(stale)}", state, None, used), False
         assert joint is not None
-        if not self.source.needs_observation:
-            # Open loop (replay): send first, so the send's timing is the tick's, not the
-            # cloud build's; the observation is still built for the recording.
-            action = self.source.act(step, None, None)
-            rec.decided = time.monotonic()
-            if action is None:
-                rec.finished = rec.decided
-                return rec, True
-            self._send(rec, action)
+        # Open loop (replay): send first, so the send's timing is the tick's, not the cloud
+        # build's; the observation is still built for the recording.
+        open_loop = not self.source.needs_observation
+        if open_loop and self._act_and_send(rec, step, None, None):
+            return rec, True
         # Phase: observation, with the perception code of training.
         try:
             built = self.builder.build(used, [self.mask(f) for f in used])
@@ -598,18 +594,23 @@ class ControlLoop:
         rec.num_voxels = built.num_voxels
         points, proprio = self.history.push(cloud, joint.value.positions)
         rec.observed = time.monotonic()
-        if self.source.needs_observation:
-            # Phase: the action (student inference).
-            action = self.source.act(step, points, proprio)
-            rec.decided = time.monotonic()
-            if action is None:
-                rec.finished = rec.decided
-                return rec, True
-            # Phase: send (training controller, then safety layer, inside the robot).
-            self._send(rec, action)
+        # Phase: the action (student inference), then the send (training controller, then
+        # safety layer, inside the robot).
+        if not open_loop and self._act_and_send(rec, step, points, proprio):
+            return rec, True
         # Phase: hand off to the recorder; its thread serialises and writes.
         self._finish(rec, joint.value, cloud, used)
         return rec, False
+
+    def _act_and_send(self, rec: TickRecord, step: int, points, proprio) -> bool:
+        """Ask the source for this tick's action and send it; True when the source is done."""
+        action = self.source.act(step, points, proprio)
+        rec.decided = time.monotonic()
+        if action is None:
+            rec.finished = rec.decided
+            return True
+        self._send(rec, action)
+        return False
 
     def _send(self, rec: TickRecord, action: np.ndarray) -> None:
         rec.policy_action = np.asarray(action, dtype=np.float64).copy()

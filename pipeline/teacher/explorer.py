@@ -189,17 +189,20 @@ class ContactExplorer(torch.nn.Module):
         """(N, 2*P*3) [current, goal] object point clouds: canonical points moved by each pose
         (`object_rot` (N, 3, 3), when given, saves converting the current quaternion)."""
         rot = quat_to_mat(object_pose[:, 3:]) if object_rot is None else object_rot
-        current = torch.matmul(rot, self.state_local.T).transpose(1, 2) + object_pose[:, None, :3]
+        current = self._cloud(rot, object_pose[:, :3])
         return torch.cat([current, self._goal_cloud(goal_pose)], dim=1).reshape(
             object_pose.shape[0], -1
         )
+
+    def _cloud(self, rot: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        """(N, P, 3) the hash's canonical points rotated by rot (N, 3, 3), moved to pos (N, 3)."""
+        return torch.matmul(rot, self.state_local.T).transpose(1, 2) + pos[:, None]
 
     def _goal_cloud(self, goal_pose: torch.Tensor) -> torch.Tensor:
         """(N, P, 3) goal clouds; goals change only at resets, so the last ones are reused."""
         key, cloud = self._goal_cache
         if key is None or key.shape != goal_pose.shape or not torch.equal(key, goal_pose):
-            rot = quat_to_mat(goal_pose[:, 3:])
-            cloud = torch.matmul(rot, self.state_local.T).transpose(1, 2) + goal_pose[:, None, :3]
+            cloud = self._cloud(quat_to_mat(goal_pose[:, 3:]), goal_pose[:, :3])
             self._goal_cache = (goal_pose.clone(), cloud)
         return cloud
 
