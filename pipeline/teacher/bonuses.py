@@ -1,9 +1,11 @@
 """Exploration bonuses behind one interface: ContactExplorer, its ablations and the baselines.
 
-Every bonus is a torch Module (its counters, networks and normalisers are buffers or
-parameters, so they are saved with the checkpoint) with:
-    compute(explore, done, obs, action) -> (reward (N,), terms)   # during rollouts
-    update() -> dict[str, float]                                   # once per PPO iteration
+Every bonus is a `Bonus` (a torch Module: its counters, networks and normalisers are buffers
+or parameters, so they are saved with the checkpoint) with:
+    compute(explore, done, obs, action) -> (reward (N,), terms)       # one step
+    compute_rollout(explores, dones, obs, actions) -> ((T, N), terms)  # a rollout, batched
+    update() -> dict[str, float]                                       # once per PPO iteration
+The runner calls `compute_rollout` once per rollout (rewards are only needed for the update).
 Each owns its optimiser. `obs` is the privileged observation the action was taken from.
 """
 
@@ -16,7 +18,12 @@ from dataclasses import dataclass, field, replace
 import torch
 from torch import nn
 
-from pipeline.teacher.explorer import ContactExplorer, ContactExplorerConfig, ExploreContext
+from pipeline.teacher.explorer import (
+    Bonus,
+    ContactExplorer,
+    ContactExplorerConfig,
+    ExploreContext,
+)
 from pipeline.teacher.state_hash import RunningNorm, StateHash, StateHashConfig
 
 
@@ -27,13 +34,16 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers[:-1])
 
 
-class NoBonus(nn.Module):
+class NoBonus(Bonus):
     """TR: task reward only."""
 
     name = "tr"
 
     def compute(self, explore, done, obs, action):
         return torch.zeros(done.shape[0]), {}
+
+    def compute_rollout(self, explores, dones, obs=None, actions=None):
+        return torch.zeros(dones.shape), {}
 
     def update(self) -> dict[str, float]:
         return {}
@@ -47,7 +57,7 @@ class LHCCConfig:
     hash: StateHashConfig = field(default_factory=lambda: StateHashConfig(bits=16))
 
 
-class LHCC(nn.Module):
+class LHCC(Bonus):
     """LHCC baseline: SimHash of an autoencoder code of the whole state, count-based bonus."""
 
     name = "lhcc"
@@ -83,7 +93,7 @@ class PredictionBonusConfig:
     buffer_size: int = 8192
 
 
-class _PredictionBonus(nn.Module):
+class _PredictionBonus(Bonus):
     """Shared machinery: buffer the (input, target) pairs, train at update, pay the error."""
 
     def __init__(self, in_dim: int, out_dim: int, cfg: PredictionBonusConfig):
@@ -225,4 +235,4 @@ def explore_context(sim) -> ExploreContext:
     )
 
 
-__all__ = ["METHODS", "explore_context", "make_bonus"]
+__all__ = ["METHODS", "Bonus", "explore_context", "make_bonus"]

@@ -130,7 +130,58 @@ def progress(score: torch.Tensor, best: torch.Tensor) -> tuple[torch.Tensor, tor
     return torch.clamp(score - best, min=0.0), torch.maximum(best, score)
 
 
-class ContactExplorer(torch.nn.Module):
+# What bonuses read from `BatchedSim.explore` (the rollout keeps these, not the lazy entries).
+EXPLORE_KEYS = (
+    "keypoints",
+    "keypoint_normals",
+    "keypoint_force",
+    "keypoint_distance",
+    "object_pose",
+    "object_rot",
+    "object_scale",
+    "goal_pose",
+    "obstacles",
+)
+
+
+class Bonus(torch.nn.Module):
+    """The interface every exploration bonus implements (a Module: its state is saved).
+
+    compute(explore, done, obs, action) -> (reward (N,), terms {name: (N,)}) for one step;
+    compute_rollout(explores, dones, obs, actions) -> (reward (T, N), terms {name: (T, N)})
+    for the T steps of a rollout, in order, with the same result as T calls of `compute`
+    (the default makes those calls; a bonus may batch them);
+    update() -> diagnostics, once per PPO iteration (train its networks).
+    """
+
+    def compute(self, explore, done, obs=None, action=None):
+        raise NotImplementedError
+
+    def update(self) -> dict[str, float]:
+        return {}
+
+    def compute_rollout(
+        self,
+        explores: list[Mapping[str, torch.Tensor]],
+        dones: torch.Tensor,
+        obs: torch.Tensor | None = None,
+        actions: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        rewards, terms = [], {}
+        for t, ex in enumerate(explores):
+            r, tm = self.compute(
+                ex,
+                dones[t],
+                None if obs is None else obs[t],
+                None if actions is None else actions[t],
+            )
+            rewards.append(r)
+            for k, v in tm.items():
+                terms.setdefault(k, []).append(v)
+        return torch.stack(rewards), {k: torch.stack(v) for k, v in terms.items()}
+
+
+class ContactExplorer(Bonus):
     """The ContactExplorer bonus; its counters, hash and running maxima are its state."""
 
     name = "contact_explorer"
@@ -180,6 +231,7 @@ class ContactExplorer(torch.nn.Module):
             StateHash(2 * 3 * len(idx), cfg.hash, seed=seed) if cfg.state_conditioned else None
         )
         self._stats: dict[str, list[torch.Tensor]] = {}
+        self.energy_chunk = 1024  # (copy, finger) rows per pass of `compute_rollout`'s energy
         self._goal_cache: tuple[torch.Tensor | None, torch.Tensor | None] = (None, None)
 
     # ----- pieces, each testable on hand-made inputs ------------------------------------------
@@ -253,6 +305,19 @@ class ContactExplorer(torch.nn.Module):
         s (N,) clusters; kp, kp_normal (N, F, 3) the keypoint l_f and its outward normal;
         scale (N,); obstacles (N, B, 15) boxes or None.
         """
+        return (
+            self.g(self.counts[s]).float() * self.region_energy(kp, kp_normal, scale, obstacles)
+        ).sum(-1)
+
+    def region_energy(
+        self,
+        kp: torch.Tensor,
+        kp_normal: torch.Tensor,
+        scale: torch.Tensor,
+        obstacles: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """(N, F, K) the energy terms of `energy` summed per region, before the count weight
+        g(C[s, f, k]) (which is constant over a region)."""
         n, f = kp.shape[:2]
         sc = scale[:, None, None]
         # In the frame scaled by 1/scale the surface is the canonical one: q = kp / scale,
@@ -272,7 +337,7 @@ class ContactExplorer(torch.nn.Module):
         per_region = (e.reshape(n * f, -1) @ self._region_onehot).reshape(n, f, -1)  # (N,F,K)
         if occlusion == "region":
             per_region = self._mask_occluded(per_region, kp, self._centers0 * sc, obstacles)
-        return (self.g(self.counts[s]).float() * per_region).sum(-1)
+        return per_region
 
     @property
     def kernel_scale(self) -> float:
@@ -384,6 +449,108 @@ class ContactExplorer(torch.nn.Module):
         self._stats.setdefault("finger_contact", []).append(contact.float().mean(0))
         self._stats.setdefault("clusters", []).append(s)
         return reward, terms
+
+    def compute_rollout(
+        self,
+        explores: list[Mapping[str, torch.Tensor]],
+        dones: torch.Tensor,
+        obs: torch.Tensor | None = None,
+        actions: torch.Tensor | None = None,
+        update_counts: bool = True,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """`compute` for the T steps of a rollout at once: (T, N) rewards and terms, equal to
+        T calls of `compute` in order (the tests check it).
+
+        The hash does not change within a rollout (it trains at `update`), so every step's
+        cluster comes from one batch; the counter seen at step t is the counter before the
+        rollout plus the contacts of steps <= t (a cumulative sum of per-step histograms);
+        only the episodic maxima need the steps in order (T cheap (N,) updates). Batching
+        the T steps saves the per-operation overhead that dominates at N = 64 on a CPU.
+        """
+        cfg = self.cfg
+        t_len, n = dones.shape
+        ex = {k: torch.cat([e[k] for e in explores]) for k in EXPLORE_KEYS if k in explores[0]}
+        if self.hash is None:
+            s = torch.zeros(t_len * n, dtype=torch.long)
+        else:
+            rot = ex.get("object_rot")
+            rot = quat_to_mat(ex["object_pose"][:, 3:]) if rot is None else rot
+            state = torch.cat(
+                [
+                    self._cloud(rot, ex["object_pose"][:, :3]),
+                    self._cloud(quat_to_mat(ex["goal_pose"][:, 3:]), ex["goal_pose"][:, :3]),
+                ],
+                dim=1,
+            ).reshape(t_len * n, -1)
+            s = self.hash.hash(state)
+            if update_counts:
+                self.hash.observe(state)
+        local = self.to_object_frame(ex)
+        scale = ex["object_scale"]
+        contact, k_f, l_f = self.contact_query(
+            ex["keypoint_distance"], ex["keypoint_force"], local["keypoints"], scale
+        )
+        f, k = self.num_fingers, self.counts.shape[2]
+        cells = self.counts.numel()
+        # Flat counter cell of every (step, copy, finger) and the counter after each step.
+        cell = (s[:, None] * f + torch.arange(f)[None]) * k + k_f  # (T*N, F)
+        step = torch.arange(t_len).repeat_interleave(n)  # (T*N,)
+        before = self.counts.reshape(1, cells)
+        if update_counts:
+            hits = (step[:, None] * cells + cell)[contact]
+            hist = torch.bincount(hits, minlength=t_len * cells).reshape(t_len, cells)
+            running = before + hist.cumsum(0).to(self.counts.dtype)  # (T, cells)
+        else:
+            running = before.expand(t_len, cells)
+        terms: dict[str, torch.Tensor] = {"contact_rate": contact.float().mean(1)}
+        reward = torch.zeros(t_len * n)
+        if cfg.use_contact:
+            c_now = running.reshape(-1)[step[:, None] * cells + cell]  # (T*N, F)
+            score_c = contact.float() * self.g(c_now).float() / f
+        if cfg.use_energy:
+            kp = local["keypoints"].gather(1, l_f[..., None].expand(-1, f, 3))
+            kpn = local["keypoint_normals"].gather(1, l_f[..., None].expand(-1, f, 3))
+            boxes = local.get("obstacles")
+            # In chunks of about one step's rows: the (rows*F, M) intermediates then stay in
+            # the cache (one (T*N*F, M) pass is slower than T passes over a step's rows).
+            chunk = max(1, self.energy_chunk // f)
+            per_region = torch.cat(
+                [
+                    self.region_energy(
+                        kp[i : i + chunk],
+                        kpn[i : i + chunk],
+                        scale[i : i + chunk],
+                        None if boxes is None else boxes[i : i + chunk],
+                    )
+                    for i in range(0, t_len * n, chunk)
+                ]
+            )  # (T*N, F, K)
+            weights = running.reshape(t_len, -1, f * k)[step, s].reshape(-1, f, k)
+            phi = (self.g(weights).float() * per_region).sum(-1)  # (T*N, F)
+        rows = torch.arange(n)
+        r_c, r_e = torch.zeros(t_len, n), torch.zeros(t_len, n)
+        for t in range(t_len):  # the episodic maxima, in step order
+            sl = slice(t * n, (t + 1) * n)
+            if cfg.use_contact:
+                r_c[t] = self._shaped("best_contact", score_c[sl], rows, s[sl])
+            if cfg.use_energy:
+                r_e[t] = self._shaped("best_energy", phi[sl] / f, rows, s[sl])
+            self.reset_episodes(dones[t])
+        if cfg.use_contact:
+            terms["contact_score"] = score_c.sum(1)
+            terms["contact_reward"] = cfg.alpha * r_c.reshape(-1)
+            reward = reward + cfg.alpha * r_c.reshape(-1)
+        if cfg.use_energy:
+            terms["energy_score"] = phi.mean(1)
+            terms["energy_reward"] = cfg.beta * r_e.reshape(-1)
+            reward = reward + cfg.beta * r_e.reshape(-1)
+        if update_counts:
+            self.counts.copy_(running[-1].reshape(self.counts.shape))
+            self.cluster_seen[s] = True
+        stats = self._stats
+        stats.setdefault("finger_contact", []).extend(contact.float().reshape(t_len, n, f).mean(1))
+        stats.setdefault("clusters", []).append(s)
+        return reward.reshape(t_len, n), {k2: v.reshape(t_len, n) for k2, v in terms.items()}
 
     def _shaped(self, best: str, score_f: torch.Tensor, rows, s) -> torch.Tensor:
         """(N,) progress reward [S - S_max]_+ of per-finger scores (N, F) (each already / F),

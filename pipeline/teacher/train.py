@@ -35,7 +35,7 @@ from pipeline.teacher.checkpoint import (
     save_checkpoint,
     state_tensors,
 )
-from pipeline.teacher.explorer import ContactExplorerConfig
+from pipeline.teacher.explorer import EXPLORE_KEYS, ContactExplorerConfig
 from pipeline.teacher.ppo import PPO, PPOConfig
 
 RECENT = 200  # finished training episodes behind `train_success` and `episode_return`
@@ -292,29 +292,28 @@ class TeacherRun:
 
     # ----- training ---------------------------------------------------------------------------
     def rollout(self, obs: torch.Tensor, tally: dict) -> torch.Tensor:
-        """Fill the PPO buffer; returns the observation after the last step."""
+        """Fill the PPO buffer; returns the observation after the last step.
+
+        The bonus is computed once for the whole rollout (`compute_rollout`, batched over its
+        steps): PPO only needs the rewards at the update, and one batch of T x N costs far
+        less than T batches of N on a CPU.
+        """
         ppo, w, gamma = self.ppo, self.cfg.bonus_weight, self.cfg.ppo.gamma
         threads = max(1, self.cfg.threads)
+        explores, dones, observations, actions = [], [], [], []
         for _ in range(self.cfg.ppo.rollout_steps):
             action, logp, value, mu = ppo.act(obs)
             res = self.sim.step(action.clamp(-1.0, 1.0))
             done = res.terminated | res.truncated
-            torch.set_num_threads(1)  # the bonus's small tensors: one thread is faster
-            bonus, terms = self.bonus.compute(res.explore, done, obs, action.clamp(-1.0, 1.0))
-            torch.set_num_threads(threads)
-            reward = res.reward + w * bonus
+            reward = res.reward
             if self.cfg.ppo.bootstrap_truncated:
                 reward = reward + gamma * value * (res.truncated & ~res.terminated)
-            if not torch.isfinite(reward).all():
-                raise FloatingPointError(
-                    f"non-finite reward at step {self.step} (bonus {self.cfg.method}); "
-                    f"the last checkpoint {self.ckpt} is intact"
-                )
             ppo.buffer.add(obs, action, logp, value, reward, done, mu)
+            explores.append({k: res.explore[k] for k in EXPLORE_KEYS})
+            dones.append(done)
+            observations.append(obs)
+            actions.append(action.clamp(-1.0, 1.0))
             tally["ep_return"] += res.reward
-            tally["bonus"] += float(bonus.mean())
-            for k, v in terms.items():
-                tally["terms"][k] = tally["terms"].get(k, 0.0) + float(v.float().mean())
             if done.any():
                 tally["recent"].extend(
                     zip(res.success[done].tolist(), tally["ep_return"][done].tolist(), strict=True)
@@ -322,6 +321,20 @@ class TeacherRun:
                 tally["ep_return"][done] = 0.0
             tally["steps"] += 1
             obs = res.privileged
+        torch.set_num_threads(1)  # the bonus's small tensors: one thread is faster
+        bonus, terms = self.bonus.compute_rollout(
+            explores, torch.stack(dones), torch.stack(observations), torch.stack(actions)
+        )
+        torch.set_num_threads(threads)
+        ppo.buffer.rewards += w * bonus
+        if not torch.isfinite(ppo.buffer.rewards).all():
+            raise FloatingPointError(
+                f"non-finite reward in the rollout ending at step {self.step} (bonus "
+                f"{self.cfg.method}); the last checkpoint {self.ckpt} is intact"
+            )
+        tally["bonus"] += float(bonus.mean(1).sum())
+        for k, v in terms.items():
+            tally["terms"][k] = tally["terms"].get(k, 0.0) + float(v.float().mean(1).sum())
         return obs
 
     def run(self) -> dict[str, Any]:

@@ -275,3 +275,66 @@ def test_hash_length_is_the_tasks_unless_the_config_sets_it():
     cfg = ContactExplorerConfig(hash=StateHashConfig(bits=5))
     assert ContactExplorer(ctx, cfg).counts.shape[0] == 32  # an explicit H wins
     assert ContactExplorer(ctx, ContactExplorerConfig(state_conditioned=False)).num_clusters == 1
+
+
+def _random_steps(t_len: int = 7, n: int = 2, seed: int = 0):
+    """A rollout of hand-made explore groups: keypoints near or on the surface (some pressing),
+    a box between some keypoints and the surface, episodes ending at random steps."""
+    gen = torch.Generator().manual_seed(seed)
+    box = torch.cat([torch.tensor([0.1, 0.0, 0.03]), torch.tensor([0.02, 0.05, 0.01])])
+    boxes = torch.cat([box, torch.eye(3).reshape(9)]).expand(n, 1, 15)
+    steps = []
+    for _ in range(t_len):
+        anchor = POINTS[torch.randint(0, 4, (n, 4), generator=gen)]
+        lift = torch.rand(n, 4, 1, generator=gen) * torch.tensor([0.0, 0.0, 0.08])
+        kp = anchor + lift + 0.002 * torch.randn(n, 4, 3, generator=gen)
+        force = (torch.rand(n, 4, generator=gen) > 0.4).float()
+        ex = explore(kp, force, obstacles=boxes)
+        ex["goal_pose"][:, 0] = torch.rand(n, generator=gen)  # moves the copies between clusters
+        steps.append(ex)
+    dones = torch.rand(t_len, n, generator=gen) > 0.7
+    return steps, dones
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        {},
+        {"max_scope": "cluster_finger"},
+        {"state_conditioned": False},
+        {"occlusion": "point"},
+        {"use_energy": False},
+        {"use_contact": False},
+    ],
+)
+def test_a_batched_rollout_equals_the_steps_one_by_one(cfg):
+    steps, dones = _random_steps()
+    one_by_one, batched = explorer(**cfg), explorer(**cfg)
+    batched.energy_chunk = 3  # several chunks, one not full
+    for ce in (one_by_one, batched):
+        if ce.hash is not None:
+            # A hash that cannot flip a bit on rounding (an untrained one sits at 0.5): the
+            # goal's x picks one of four clusters.
+            gx = ce.state_local.shape[0] * 3  # the goal cloud's first x
+            ce.hash.hash = lambda states, gx=gx: (states[:, gx] * 4).long().clamp(0, 3)
+    want = [one_by_one.compute(ex, dones[t]) for t, ex in enumerate(steps)]
+    reward, terms = batched.compute_rollout(steps, dones)
+    assert reward.shape == dones.shape
+    assert torch.allclose(reward, torch.stack([r for r, _ in want]), rtol=1e-5, atol=1e-6)
+    for k, v in terms.items():
+        assert torch.allclose(v, torch.stack([tm[k] for _, tm in want]), rtol=1e-5, atol=1e-6)
+    assert torch.equal(batched.counts, one_by_one.counts) and batched.counts.sum() > 0
+    assert torch.equal(batched.best_contact, one_by_one.best_contact)
+    assert torch.allclose(batched.best_energy, one_by_one.best_energy)
+    assert torch.equal(batched.cluster_seen, one_by_one.cluster_seen)
+    if batched.hash is not None:
+        assert torch.equal(batched.hash.buffer, one_by_one.hash.buffer)
+    assert batched.diagnostics() == pytest.approx(one_by_one.diagnostics())
+
+
+def test_hash_buffer_keeps_the_newest_states_of_a_batch_larger_than_itself():
+    h = StateHash(2, StateHashConfig(bits=2, buffer_size=4), seed=0)
+    h.observe(torch.arange(6.0)[:, None].expand(6, 2))
+    h.observe(torch.arange(10.0, 17.0)[:, None].expand(7, 2))
+    assert sorted(h.buffer[:, 0].tolist()) == [13.0, 14.0, 15.0, 16.0]
+    assert int(h.buffer_len) == 4
