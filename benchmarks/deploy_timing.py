@@ -8,8 +8,9 @@ tick -> send), overruns and holds. Writes data/benchmarks/deploy_timing.json.
 
 Targets on the 2-core dev machine: p99 period deviation <= 2 ms, p99 sensor-to-action latency
 <= 30 ms, no overruns. The latency includes the simulated cameras' transport delay (15-35 ms
-by default, `--camera-delay-ms`) and the wait for the next tick (up to one 33 ms frame
-period), which no loop can remove: see `floor` in the JSON.
+by default, `--camera-delay-ms`), which no loop can remove. The loop's phase lock (default)
+ticks just after the slowest delivery; `--variants default,free_phase` compares it with a
+free-running phase (which adds up to one 33 ms frame period of waiting): see `floor`.
 """
 
 from __future__ import annotations
@@ -50,6 +51,8 @@ VARIANTS = {
     "normal_sched": {"realtime_priority": None},  # the tick thread scheduled like the rest
     "py_switch": {"switch_interval_s": 0.005},  # Python's default GIL hand-off interval
     "no_spin": {"spin_s": 0.0},  # sleep only, no busy-wait before the deadline
+    "free_phase": {"phase_lock": False},  # ticks at a random phase of the camera stream
+    "lock_late": {"phase_margin_s": 0.008},  # phase-locked 6 ms later than the default
 }
 
 
@@ -100,7 +103,7 @@ def main() -> None:
 
     lo, hi = args.camera_delay_ms
     t = results[names[0]]["timing"]
-    met = {k: (t[k] is not None and t[k] <= v) for k, v in TARGETS.items()}
+    met = {k: bool(t[k] is not None and t[k] <= v) for k, v in TARGETS.items()}
     report = {
         "seconds": args.seconds,
         "student": origin,
@@ -110,9 +113,13 @@ def main() -> None:
             "loadavg_before": load_before,
             "loadavg_after": load_after,
         },
-        # Newest-frame age at a tick is at least the transport delay; a free-running 30 Hz
-        # camera adds up to one frame period of waiting for the tick.
-        "floor": {"min_delay_ms": lo, "max_delay_plus_frame_period_ms": hi + 1000 / 30},
+        # Newest-frame age at a tick: at least the transport delay; phase-locked ticks see
+        # at most the largest delay (+ margin) every tick, a free phase up to one more period.
+        "floor": {
+            "min_delay_ms": lo,
+            "phase_locked_ms": hi + 1e3 * LoopTuning().phase_margin_s,
+            "free_phase_max_delay_plus_frame_period_ms": hi + 1000 / 30,
+        },
         "targets": TARGETS,
         "targets_met": met,
         "tuning": {n: VARIANTS[n] for n in names},

@@ -237,6 +237,49 @@ class TickScheduler:
         return Tick(k, target, self.clock(), skipped)
 
 
+def phase_locked_start(
+    stamps: Sequence[float],
+    delays: Sequence[float],
+    loop_period: float,
+    not_before: float,
+    margin: float = 0.002,
+) -> tuple[float, str]:
+    """(t0, why): the first tick deadline >= not_before that lies `max(delays) + margin` after
+    a capture of a periodic stream, or (nan, why not).
+
+    stamps: capture times of consecutive frames (s); delays: their capture -> arrival times.
+    The stream's period and phase come from a least-squares fit of the stamps to a regular
+    grid, so one late capture does not move the lock. The tick grid keeps that phase only if
+    the loop period is a whole number of stream periods.
+    """
+    t = np.sort(np.asarray(stamps, dtype=np.float64))
+    if len(t) < 4 or len(delays) == 0:
+        return math.nan, f"only {len(t)} frames seen"
+    gaps = np.diff(t)
+    median = float(np.median(gaps))
+    if not median > 0:
+        return math.nan, "frames without distinct capture times"
+    # Mean of the gaps that are not skipped frames: stamps quantised to a clock tick (the
+    # simulated rig's 5 ms physics step gives gaps of 35, 35, 30 ms) average out; then the
+    # fit, refined once with its own period.
+    period = float(gaps[gaps < 1.5 * median].mean())
+    for _ in range(2):
+        n = np.round((t - t[0]) / period)
+        period, offset = (float(v) for v in np.polyfit(n, t, 1))  # t ~ offset + period n
+    ratio = loop_period / period
+    if round(ratio) < 1 or abs(ratio - round(ratio)) > 0.01:
+        return math.nan, (
+            f"the loop period ({loop_period * 1e3:.1f} ms) is not a whole number of camera "
+            f"periods ({period * 1e3:.1f} ms)"
+        )
+    lag = float(np.max(delays)) + margin
+    anchor = offset + period * n[-1] + lag  # a deadline right after the newest frame arrived
+    k = math.ceil((not_before - anchor) / period)
+    return float(anchor + k * period), (
+        f"ticks {lag * 1e3:.1f} ms after the captures of a {1 / period:.1f} Hz stream"
+    )
+
+
 # ----- action sources -------------------------------------------------------------------------
 
 
@@ -295,8 +338,18 @@ class LoopTuning:
     # against 1.6-4.6 ms, tick-to-send p99 12 ms against 16-21 ms. Needs root or
     # CAP_SYS_NICE; without them the loop warns once and runs with normal scheduling.
     realtime_priority: int | None = 10
+    # Phase lock: put the tick grid just after the moment the first camera's frames have all
+    # arrived (capture + the largest delivery delay seen while locking + margin), instead of
+    # at a random phase of the 30 Hz stream. The newest frame at a tick is then as young as
+    # the delivery delay allows, every tick (a free-running phase adds up to one frame period).
+    # Needs the loop period to be a whole number of camera periods (100 ms = 3 x 33.3 ms).
+    phase_lock: bool = True
+    phase_lock_s: float = 0.6  # s of the stream watched to find its phase and delays
+    phase_margin_s: float = 0.002  # s added to the largest delivery delay seen
 
     def __post_init__(self) -> None:
+        if not self.phase_lock_s > 0 or self.phase_margin_s < 0:
+            raise ValueError("phase_lock_s must be > 0 and phase_margin_s >= 0")
         if not self.switch_interval_s > 0 or self.torch_threads < 1:
             raise ValueError("switch_interval_s must be > 0 and torch_threads >= 1")
         if not self.poll_hz > 0 or self.buffer_size < 1:
@@ -488,7 +541,7 @@ class ControlLoop:
                 self.history.reset()
                 self.source.reset()
                 sched = TickScheduler(cfg.rate_hz, cfg.tuning.spin_s, self.stop_event)
-                sched.start()
+                sched.start(self._lock_phase() if cfg.tuning.phase_lock else None)
                 end = None if cfg.duration_s is None else sched.deadline(0) + cfg.duration_s
                 step = 0  # actions sent so far (the source's index)
                 hold_since: float | None = None
@@ -555,6 +608,33 @@ class ControlLoop:
                 )
             if self.stop_event.wait(0.005):
                 return
+
+    def _lock_phase(self) -> float | None:
+        """Watch the first camera for `phase_lock_s` and return the phase-locked first deadline
+        (None, said once, when the stream does not allow a lock)."""
+        tuning, cam = self.cfg.tuning, self.cameras[0].name
+        buf = self.frames[cam]
+        seen: dict[float, float] = {}  # capture stamp -> arrival
+        begin = time.monotonic()
+        while time.monotonic() - begin < tuning.phase_lock_s and not self.stop_event.is_set():
+            self.poller.poll_once()  # 1 ms resolution on arrivals (the poller thread: 5 ms)
+            s = buf.latest()
+            if s is not None and s.timestamp >= begin and s.timestamp not in seen:
+                seen[s.timestamp] = s.received
+            time.sleep(0.001)
+        stamps = sorted(seen)
+        t0, why = phase_locked_start(
+            stamps,
+            [seen[t] - t for t in stamps],
+            self.cfg.period,
+            time.monotonic() + self.cfg.period,
+            tuning.phase_margin_s,
+        )
+        if math.isnan(t0):
+            self.log(f"phase lock off ({why}): ticking at a free phase")
+            return None
+        self.log(f"phase lock on {cam}: {why}")
+        return t0
 
     def _tick(self, tick: Tick, step: int) -> tuple[TickRecord, bool]:
         """One tick; returns its record and whether the source has finished."""

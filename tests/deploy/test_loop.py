@@ -27,6 +27,7 @@ from pipeline.deploy.loop import (
     SensorWarmupError,
     TickScheduler,
     handle_signals,
+    phase_locked_start,
     realtime_settings,
 )
 from pipeline.deploy.robot import JointState, Robot
@@ -281,6 +282,8 @@ class ListSink:
 
 def make_loop(cameras, source, robot=None, sink=None, **cfg) -> ControlLoop:
     cfg.setdefault("max_sensor_age_s", 0.15)
+    # These tests time their events from the warm-up: no phase-lock watch before tick 0.
+    cfg.setdefault("tuning", LoopTuning(phase_lock=False))
     return ControlLoop(
         LoopConfig(rate_hz=20.0, **cfg),
         robot or FakeRobot(),
@@ -370,3 +373,72 @@ def test_without_realtime_permission_the_loop_warns_and_runs(monkeypatch):
         assert sys.getswitchinterval() == LoopTuning().switch_interval_s
     with pytest.raises(ValueError, match=r"1\.\.99"):
         LoopTuning(realtime_priority=0)
+
+
+# ----- phase lock -----------------------------------------------------------------------------
+
+
+def _pseudo_delay(k: int) -> float:
+    """A repeatable delivery delay in [15, 35) ms for frame k."""
+    return 0.015 + 0.02 * ((k * 0.6180339887) % 1.0)
+
+
+class DelayedCamera(FakeCamera):
+    """A 30 Hz stream captured at phase + k / 30 and delivered 15-35 ms later (by the clock)."""
+
+    def __init__(self, name: str = "cam0", phase: float = 0.0123):
+        super().__init__(name)
+        self.phase = phase
+
+    def latest(self) -> Frame | None:
+        now = time.monotonic()
+        k = int(np.floor((now - self.phase) * 30.0))
+        while self.phase + k / 30.0 + _pseudo_delay(k) > now:
+            k -= 1
+        return Frame(np.ones((48, 64), np.float32), self.phase + k / 30.0, self.name)
+
+
+def test_phase_lock_puts_ticks_right_after_the_slowest_delivery():
+    gen = np.random.default_rng(0)
+    k = np.arange(20)
+    stamps = 100.0123 + k / 30.0 + gen.normal(0, 2e-4, 20)  # capture jitter
+    delays = gen.uniform(0.015, 0.035, 20)
+    t0, why = phase_locked_start(stamps, delays, 0.1, not_before=101.0, margin=0.002)
+    assert 101.0 <= t0 < 101.0 + 1 / 30
+    lag = (t0 - 100.0123) % (1 / 30)  # where the deadline sits in the camera period
+    assert lag == pytest.approx((delays.max() + 0.002) % (1 / 30), abs=5e-4)
+    assert "30.0 Hz" in why
+    # Stamps on a 5 ms clock (the simulated rig's physics step) and a skipped frame.
+    quantised = np.delete(np.floor(stamps / 0.005) * 0.005, 7)
+    t0, _ = phase_locked_start(quantised, delays, 0.1, not_before=101.0, margin=0.002)
+    lag = (t0 - 100.0123) % (1 / 30)
+    assert lag == pytest.approx((delays.max() + 0.002) % (1 / 30), abs=3e-3)
+    # A loop period that is not a whole number of camera periods cannot keep a phase.
+    t0, why = phase_locked_start(stamps, delays, 0.05, not_before=101.0)
+    assert np.isnan(t0) and "whole number" in why
+    assert np.isnan(phase_locked_start(stamps[:3], delays[:3], 0.1, 101.0)[0])
+
+
+@pytest.mark.parametrize("lock", [True, False])
+def test_a_phase_locked_loop_sees_frames_no_older_than_the_delivery_delay(lock):
+    cam = DelayedCamera()
+    said: list[str] = []
+    loop = ControlLoop(
+        LoopConfig(rate_hz=10.0, max_steps=12, tuning=LoopTuning(phase_lock=lock)),
+        FakeRobot(),
+        [cam],
+        ZeroSource(),
+        FakeBuilder(),  # type: ignore[arg-type]
+        lambda f: np.zeros(f.shape, bool),
+        log=said.append,
+    )
+    res = loop.run()
+    assert any("phase lock on cam0" in m for m in said) == lock
+    ages = np.array([r.deadline - r.frame_stamps["cam0"] for r in res.records])
+    assert len(ages) == 12
+    if lock:
+        # The largest delay is just under 35 ms: every tick gets a frame <= 35 + 2 ms old.
+        assert np.quantile(ages, 0.9) <= 0.035 + 0.002 + 0.002
+        assert ages.min() >= 0.015
+    else:  # a free phase: tick 0 one period after the warm-up, at whatever phase that is
+        assert ages.max() < 0.035 + 1 / 30 + 0.003
