@@ -57,11 +57,17 @@ def test_explore_group_keeps_its_own_step_values():
     sim.reset()
     kept = sim.step(torch.zeros(2, 2)).explore  # nothing read yet: lazy entries pending
     pose = kept["object_pose"].clone()
+    # What the runner keeps for the rollout's bonus: none of it may alias a reused buffer.
+    from pipeline.teacher.explorer import EXPLORE_KEYS
+
+    copies = {k: kept[k].clone() for k in EXPLORE_KEYS}
     for d in sim.datas:  # move the boxes before the next steps
         d.qpos[sim.task.target_qpos] += 1.0
     for _ in range(3):
         sim.step(torch.zeros(2, 2))
     assert not torch.allclose(sim.explore["object_pose"], pose)
+    for k in EXPLORE_KEYS:
+        assert torch.equal(kept[k], copies[k]), k
     expected = torch.einsum("nij,mj->nmi", quat_to_mat(pose[:, 3:]), sim.surface_points)
     assert torch.allclose(kept["surface_points"], expected + pose[:, None, :3], atol=1e-5)
     assert set(kept) >= {"surface_points", "keypoint_nearest", "keypoints"}
