@@ -19,6 +19,7 @@ import json
 import statistics
 from pathlib import Path
 
+from pipeline.teacher.explorer import ContactExplorerConfig
 from pipeline.teacher.train import TeacherConfig, TeacherRun
 
 
@@ -31,6 +32,13 @@ def main() -> None:
     ap.add_argument("--num-envs", type=int, default=256)  # Box Push learns far better than at 64
     ap.add_argument("--threads", type=int, default=2, help="physics threads per run")
     ap.add_argument("--out", default="data/benchmarks/teachers")
+    ap.add_argument(
+        "--max-scope",
+        choices=["episode", "cluster_finger"],
+        default="episode",
+        help="ContactExplorer's running maxima: per episode (paper) or per (copy, cluster, "
+        "finger) (authors' code); the same for single_state on a one-finger task",
+    )
     args = ap.parse_args()
     out = Path(args.out)
     rows = []
@@ -45,6 +53,7 @@ def main() -> None:
                 threads=args.threads,
                 out=out,
                 progress=False,
+                explorer=ContactExplorerConfig(max_scope=args.max_scope),
             )
             summary_path = cfg.run_dir() / "summary.json"
             if summary_path.exists():
