@@ -402,20 +402,7 @@ class ContactExplorer(Bonus):
         restart afterwards, so the next episode's first step is measured from zero.
         """
         cfg = self.cfg
-        if self.hash is None:
-            s = torch.zeros(explore["object_pose"].shape[0], dtype=torch.long)
-        else:
-            state = self.object_state(
-                explore["object_pose"], explore["goal_pose"], explore.get("object_rot")
-            )
-            s = self.hash.hash(state)
-            if update_counts:
-                self.hash.observe(state)
-        local = self.to_object_frame(explore)
-        scale = explore["object_scale"]
-        contact, k_f, l_f = self.contact_query(
-            explore["keypoint_distance"], explore["keypoint_force"], local["keypoints"], scale
-        )
+        s, local, scale, contact, k_f, l_f = self._clusters_and_contacts(explore, update_counts)
         n, f = contact.shape
         if update_counts:
             # C[s, f, k_f] += 1 for every finger in contact (duplicates accumulate).
@@ -450,6 +437,26 @@ class ContactExplorer(Bonus):
         self._stats.setdefault("clusters", []).append(s)
         return reward, terms
 
+    def _clusters_and_contacts(self, explore: Mapping[str, torch.Tensor], update_counts: bool):
+        """(s, local, scale, contact, k_f, l_f) of a batch of explore rows: state clusters (the
+        hash remembers the states for its training when `update_counts`), the object-frame
+        keypoints and boxes, the object scale and the ContactQuery."""
+        if self.hash is None:
+            s = torch.zeros(explore["object_pose"].shape[0], dtype=torch.long)
+        else:
+            state = self.object_state(
+                explore["object_pose"], explore["goal_pose"], explore.get("object_rot")
+            )
+            s = self.hash.hash(state)
+            if update_counts:
+                self.hash.observe(state)
+        local = self.to_object_frame(explore)
+        scale = explore["object_scale"]
+        contact, k_f, l_f = self.contact_query(
+            explore["keypoint_distance"], explore["keypoint_force"], local["keypoints"], scale
+        )
+        return s, local, scale, contact, k_f, l_f
+
     def compute_rollout(
         self,
         explores: list[Mapping[str, torch.Tensor]],
@@ -470,26 +477,7 @@ class ContactExplorer(Bonus):
         cfg = self.cfg
         t_len, n = dones.shape
         ex = {k: torch.cat([e[k] for e in explores]) for k in EXPLORE_KEYS if k in explores[0]}
-        if self.hash is None:
-            s = torch.zeros(t_len * n, dtype=torch.long)
-        else:
-            rot = ex.get("object_rot")
-            rot = quat_to_mat(ex["object_pose"][:, 3:]) if rot is None else rot
-            state = torch.cat(
-                [
-                    self._cloud(rot, ex["object_pose"][:, :3]),
-                    self._cloud(quat_to_mat(ex["goal_pose"][:, 3:]), ex["goal_pose"][:, :3]),
-                ],
-                dim=1,
-            ).reshape(t_len * n, -1)
-            s = self.hash.hash(state)
-            if update_counts:
-                self.hash.observe(state)
-        local = self.to_object_frame(ex)
-        scale = ex["object_scale"]
-        contact, k_f, l_f = self.contact_query(
-            ex["keypoint_distance"], ex["keypoint_force"], local["keypoints"], scale
-        )
+        s, local, scale, contact, k_f, l_f = self._clusters_and_contacts(ex, update_counts)
         f, k = self.num_fingers, self.counts.shape[2]
         cells = self.counts.numel()
         # Flat counter cell of every (step, copy, finger) and the counter after each step.
