@@ -113,3 +113,18 @@ def test_paper_figures():
     f = paper_figures(evals, 1000)
     assert f == {"best_success": 0.9, "success_at_40pct": 0.5, "steps_to_70pct": 600}
     assert paper_figures([(0, 0.1)], 10)["steps_to_70pct"] is None
+
+
+def test_a_non_finite_bonus_stops_the_run_and_keeps_the_last_checkpoint(tmp_path):
+    TeacherRun(tiny(tmp_path)).run()
+    run = TeacherRun(tiny(tmp_path, resume=True, total_steps=128))
+    ckpt = run.dir / "last.safetensors"
+    before = ckpt.read_bytes()
+
+    def broken(explores, dones, obs=None, actions=None):
+        return torch.full(dones.shape, float("nan")), {}
+
+    run.bonus.compute_rollout = broken
+    with pytest.raises(FloatingPointError, match=r"non-finite reward.*intact"):
+        run.run()
+    assert ckpt.read_bytes() == before
