@@ -300,7 +300,7 @@ class TeacherRun:
         """
         ppo, w, gamma = self.ppo, self.cfg.bonus_weight, self.cfg.ppo.gamma
         threads = max(1, self.cfg.threads)
-        explores, dones, observations, actions = [], [], [], []
+        explores = []
         for _ in range(self.cfg.ppo.rollout_steps):
             action, logp, value, mu = ppo.act(obs)
             res = self.sim.step(action.clamp(-1.0, 1.0))
@@ -310,9 +310,6 @@ class TeacherRun:
                 reward = reward + gamma * value * (res.truncated & ~res.terminated)
             ppo.buffer.add(obs, action, logp, value, reward, done, mu)
             explores.append({k: res.explore[k] for k in EXPLORE_KEYS})
-            dones.append(done)
-            observations.append(obs)
-            actions.append(action.clamp(-1.0, 1.0))
             tally["ep_return"] += res.reward
             if done.any():
                 tally["recent"].extend(
@@ -322,12 +319,13 @@ class TeacherRun:
             tally["steps"] += 1
             obs = res.privileged
         torch.set_num_threads(1)  # the bonus's small tensors: one thread is faster
+        buf = ppo.buffer  # the rollout's observations, actions (as sent: clamped) and dones
         bonus, terms = self.bonus.compute_rollout(
-            explores, torch.stack(dones), torch.stack(observations), torch.stack(actions)
+            explores, buf.dones.bool(), buf.obs, buf.actions.clamp(-1.0, 1.0)
         )
         torch.set_num_threads(threads)
-        ppo.buffer.rewards += w * bonus
-        if not torch.isfinite(ppo.buffer.rewards).all():
+        buf.rewards += w * bonus
+        if not torch.isfinite(buf.rewards).all():
             raise FloatingPointError(
                 f"non-finite reward in the rollout ending at step {self.step} (bonus "
                 f"{self.cfg.method}); the last checkpoint {self.ckpt} is intact"
