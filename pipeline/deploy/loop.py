@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import bisect
 import contextlib
+import gc
 import math
 import os
 import signal
@@ -346,6 +347,11 @@ class LoopTuning:
     phase_lock: bool = True
     phase_lock_s: float = 0.6  # s of the stream watched to find its phase and delays
     phase_margin_s: float = 0.002  # s added to the largest delivery delay seen
+    # Collect once, then move every object alive into the garbage collector's permanent
+    # generation for the run. Python's full collections otherwise walk everything the process
+    # has imported (torch, LeRobot, Open3D: ~0.5 M objects, 200 ms on the 2-core machine) and
+    # hold the GIL meanwhile: a tick that lands on one is a tenth of a second late.
+    freeze_gc: bool = True
 
     def __post_init__(self) -> None:
         if not self.phase_lock_s > 0 or self.phase_margin_s < 0:
@@ -738,9 +744,12 @@ _warned_no_rt: list[bool] = []  # warn once per process
 
 @contextlib.contextmanager
 def realtime_settings(tuning: LoopTuning) -> Iterator[None]:
-    """Shorter GIL hand-offs, single-threaded torch and (optionally) SCHED_FIFO for the
-    calling thread, for the loop's duration."""
+    """Shorter GIL hand-offs, single-threaded torch, a frozen garbage collector and
+    (optionally) SCHED_FIFO for the calling thread, for the loop's duration."""
     interval, threads = sys.getswitchinterval(), torch.get_num_threads()
+    if tuning.freeze_gc:
+        gc.collect()
+        gc.freeze()
     sys.setswitchinterval(tuning.switch_interval_s)
     torch.set_num_threads(tuning.torch_threads)
     policy = None
@@ -761,6 +770,8 @@ def realtime_settings(tuning: LoopTuning) -> Iterator[None]:
     try:
         yield
     finally:
+        if tuning.freeze_gc:
+            gc.unfreeze()
         sys.setswitchinterval(interval)
         torch.set_num_threads(threads)
         if policy is not None:

@@ -177,6 +177,10 @@ def replay_report(rig: SimRig, episode: RecordedEpisode, wait_s: float = 0.5) ->
     )
     moved = episode.qpos[final, a : a + 3] - episode.qpos[0, a : a + 3]
     pos, ang = errors[final]
+    # Command k should take effect on control boundary k (physics step k * substeps); one that
+    # lands elsewhere (a stalled loop, a busy machine) explains a joint error by itself.
+    sub = rig.substeps
+    offsets = [s - k * sub for k, s in enumerate(rig.command_steps[:final])]
     return {
         "episode": episode.index,
         "dataset": episode.source,
@@ -186,6 +190,8 @@ def replay_report(rig: SimRig, episode: RecordedEpisode, wait_s: float = 0.5) ->
         "max_position_error_m": max(e[0] for e in errors),
         "max_angle_error_deg": max(e[1] for e in errors),
         "max_joint_error_rad": joint_err,
+        "commands_off_schedule": sum(o != 0 for o in offsets),
+        "max_command_offset_ms": max((abs(o) for o in offsets), default=0) * rig.dt * 1e3,
         "object_moved_m": float(np.linalg.norm(moved)),
         "robot_moved_rad": float(
             np.abs(episode.qpos[final, joints] - episode.qpos[0, joints]).max()

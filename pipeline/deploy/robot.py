@@ -459,6 +459,7 @@ class SimRig:
         self._frozen = False  # a replay start waits for the first command
         self._unstable = False
         self._stalls = 0
+        self.command_steps: list[int] = []  # physics step at which each command took effect
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._running = False
@@ -516,6 +517,7 @@ class SimRig:
         self._steps = 0
         self._frozen = freeze
         self._unstable = False
+        self.command_steps = []
         self.monitor.reset()
         self.monitor.observe()
         for cam in self.cameras:
@@ -660,7 +662,11 @@ class SimJointDriver(JointDriver):
     def write(self, targets: np.ndarray) -> None:
         rig = self.rig
         with rig.lock:
+            # Step the physics up to now first: the physics thread may be a few ms behind, and
+            # the steps it owes happened before the command arrived.
+            rig.advance()
             rig._unfreeze()
+            rig.command_steps.append(rig._steps)
             rig.data.ctrl[self._act] = targets
 
     def atomic(self) -> contextlib.AbstractContextManager[Any]:

@@ -221,6 +221,12 @@ def run_deploy(
             f"after {replay['steps']} steps (max {mm['max_position_error_m']:.2f} mm; object "
             f"moved {replay['object_moved_m'] * 1e3:.1f} mm)"
         )
+        if replay["commands_off_schedule"]:
+            print(
+                f"  replay   {replay['commands_off_schedule']} command(s) landed off their control "
+                f"boundary (by up to {replay['max_command_offset_ms']:.0f} ms): the loop was late, "
+                "so the replay cannot match the recording exactly"
+            )
     if cfg.record:
         print(f"  bag      {bag}")
     print(f"  timing   {timing_path}")

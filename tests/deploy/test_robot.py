@@ -5,6 +5,7 @@ from __future__ import annotations
 import pipeline  # noqa: F401  (first: sets OpenMP env vars before anything loads torch)
 
 # isort: split
+import math
 import time
 
 import numpy as np
@@ -123,3 +124,29 @@ def test_bad_rig_inputs_are_refused(rig):
         SimRig("box_push")
     with pytest.raises(ValueError, match="delays"):
         CameraTiming(delay_min_s=0.05, delay_max_s=0.01)
+
+
+def test_a_command_takes_effect_on_the_physics_step_it_arrives_at(rig):
+    """The rig steps the physics up to the arrival before applying a command (never onto steps
+    that were already in the past) and records the step, which replay reports compare with
+    the schedule."""
+    with rig.lock:
+        rig.reset_to(rig.data.qpos.copy(), np.zeros(rig.model.nv), freeze=True)
+    robot, sub, dt = rig.robot, rig.substeps, rig.dt
+    frozen_q = robot.joint_state().positions
+    time.sleep(0.05)
+    np.testing.assert_array_equal(robot.joint_state().positions, frozen_q)  # waits, frozen
+    bounds = []
+    for k, late_s in enumerate([0.0, 0.0, 0.06]):
+        if k:  # command k is due k periods after the first (0.1 s), plus a deliberate delay
+            time.sleep(max(0.0, rig._anchor + 0.5 * dt + 0.1 * k + late_s - time.monotonic()))
+        before = time.monotonic()
+        robot.send_action(np.zeros(22))
+        after = time.monotonic()
+        bounds.append(
+            (math.floor((before - rig._anchor) / dt), math.floor((after - rig._anchor) / dt))
+        )
+    assert rig.command_steps[0] == 0  # the first command starts the world
+    for k, (lo, hi) in enumerate(bounds[1:], start=1):
+        assert lo <= rig.command_steps[k] <= hi, (k, rig.command_steps, bounds)
+    assert rig.command_steps[2] - 2 * sub >= 12  # 60 ms late = 12 physics steps of 5 ms
