@@ -254,3 +254,23 @@ def test_singulation_is_solvable_by_a_scripted_press_and_drag():
         succeeded |= res.success
     assert succeeded.float().mean() >= 0.5, f"only {int(succeeded.sum())} of 6 pulled out"
     sim.close()
+
+
+def test_box_push_starts_need_the_same_face_of_the_box():
+    """Both starts are solved by pushing the box's outer face; the +x start turns the box so
+    that this is the same face (the same surface regions) on both sides, the situation in
+    which one global contact counter interferes across object states."""
+    from pipeline.sim.tasks.base import quat_to_mat
+    from pipeline.sim.tasks.box_push import BoxPush, BoxPushConfig
+
+    for mirrored in (True, False):
+        sim = BatchedSim(BoxPush(BoxPushConfig(mirrored_start=mirrored)), 16, seed=4, threads=1)
+        pose = sim.reset().explore["object_pose"]
+        x = pose[:, 0]
+        assert (x > 0).any() and (x < 0).any()  # both starts drawn
+        outward = torch.zeros(16, 3)
+        outward[:, 0] = torch.sign(x)  # the face to push looks away from the goal
+        local = torch.einsum("nji,nj->ni", quat_to_mat(pose[:, 3:]), outward)  # R^T d
+        faces = {tuple(v.round().int().tolist()) for v in local}
+        assert len(faces) == (1 if mirrored else 2), faces
+        sim.close()

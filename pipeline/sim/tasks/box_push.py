@@ -1,10 +1,17 @@
 """Box Push, the paper's object-state diagnostic (appendix, "Object State Clustering Ablation").
 
 An actuated ball pushes a box that starts at either end of a wall to a goal in the middle. The
-two starts need opposite pushes, so one global contact counter saturates on the first one it
-learns; state-conditioned counters keep both novel. Sizes follow the authors' published
-implementation: ball radius 0.15, box side 2, box centre at x = -3 or 3, goal at the origin,
-ball starting at (0, -3), 200-step episodes, success within 0.5 of the goal.
+two starts need opposite pushes, each with the box's outer face. The box on the +x side starts
+turned by half a turn, so that the outer face is the same face of the box (the same surface
+regions) on both sides: the paper's point is that one global contact counter then saturates
+on the contact pattern of whichever side is learnt first and stops paying for it on the other
+side, where it is still needed, while counters per object-state cluster keep it novel there.
+With the box unturned on both sides the two pushes use opposite faces, whose counts do not
+interfere, and the diagnostic cannot tell the two apart (`mirrored_start=False`: in 13 runs of
+that layout, ContactExplorer and the single-state counter were within each other's seed spread).
+Sizes follow the authors' published implementation: ball radius 0.15, box side 2, box centre
+at x = -3 or 3, goal at the origin, ball starting at (0, -3), 200-step episodes, success within
+0.5 of the goal.
 """
 
 from __future__ import annotations
@@ -45,6 +52,8 @@ class BoxPushConfig(TaskConfig):
     contact_distance: float = 0.12  # surface points on a 2 m box are ~0.15 m apart
     kernel_scale: float = 0.6  # the hand tasks' 3 cm kernel scaled to the 2 m box
     start_noise: float = 0.1
+    # The +x start turns the box by 180 deg about z: both starts push the same face (see above).
+    mirrored_start: bool = True
 
 
 class BallController:
@@ -200,7 +209,8 @@ class BoxPush(Task):
         data.ctrl[self.ball_act] = ball
         q = self.target_qpos
         data.qpos[q : q + 3] = [side * cfg.box_start_x, 0.0, cfg.box_side / 2 + 1e-3]
-        data.qpos[q + 3 : q + 7] = [1, 0, 0, 0]
+        turned = side > 0 and cfg.mirrored_start  # half a turn about z: (w, x, y, z) = (0, 0, 0, 1)
+        data.qpos[q + 3 : q + 7] = [0, 0, 0, 1] if turned else [1, 0, 0, 0]
         mujoco.mj_forward(model, data)
         return np.array([0.0, 0.0, cfg.box_side / 2, 1.0, 0.0, 0.0, 0.0])
 
