@@ -214,6 +214,7 @@ class ContactExplorer(Bonus):
         self.register_buffer("_region_onehot", onehot, persistent=False)
         # Canonical surface (object frame) and the per-point constants of `energy`.
         pts, nrm = ctx.surface_points.float(), ctx.surface_normals.float()
+        size = float((pts.max(0).values - pts.min(0).values).max())  # the object's largest extent
         self.register_buffer("points0", pts.clone(), persistent=False)
         self.register_buffer("normals0", nrm.clone(), persistent=False)
         # Right-hand sides of the pairwise products in `energy` (q: a keypoint / scale):
@@ -228,7 +229,11 @@ class ContactExplorer(Bonus):
         self.register_buffer("_rhs_kn", -nrm.T.contiguous(), persistent=False)
         self.register_buffer("_centers0", (onehot.T @ pts) / self._region_size, persistent=False)
         self.hash = (
-            StateHash(2 * 3 * len(idx), cfg.hash, seed=seed) if cfg.state_conditioned else None
+            StateHash(
+                2 * 3 * len(idx), cfg.hash, seed=seed, min_std=cfg.hash.min_std_fraction * size
+            )
+            if cfg.state_conditioned
+            else None
         )
         self._stats: dict[str, list[torch.Tensor]] = {}
         self.energy_chunk = 1024  # (copy, finger) rows per pass of `compute_rollout`'s energy

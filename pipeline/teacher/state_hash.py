@@ -31,17 +31,28 @@ class StateHashConfig:
     #                          on each new num_envs x 16 batch: 1024 states at N = 64)
     code_noise: float = 0.0  # U(-a, a) added to the code before binarising in training
     #                          (the authors' implementation uses 0.3; the paper gives none)
+    # Floor of the input normaliser's std, as a fraction of the object's size (ContactExplorer
+    # sets the absolute floor from its object). Without it a coordinate that hardly varies
+    # (a box's height while it slides: 0.3 mm std on Box Push) is divided by its own jitter,
+    # and a 1 mm settling of the box under a push moves the state to another cluster: fresh
+    # counts for every contact, whatever the box's real state.
+    min_std_fraction: float = 0.05
 
     def __post_init__(self) -> None:
         if self.bits is not None and not 1 <= self.bits <= 24:
             raise ValueError(f"bits must be in [1, 24], got {self.bits}")
+        if self.min_std_fraction < 0:
+            raise ValueError(f"min_std_fraction must be >= 0, got {self.min_std_fraction}")
 
 
 class RunningNorm(nn.Module):
-    """Running mean and variance (Chan's parallel update); normalises to zero mean, unit std."""
+    """Running mean and variance (Chan's parallel update); normalises to zero mean, unit std.
 
-    def __init__(self, dim: int, clip: float = 10.0, eps: float = 1e-4):
+    `min_std`: features are divided by at least this (their variation below it is noise)."""
+
+    def __init__(self, dim: int, clip: float = 10.0, eps: float = 1e-4, min_std: float = 0.0):
         super().__init__()
+        self.min_std = float(min_std)
         self.register_buffer("mean", torch.zeros(dim, dtype=torch.float64))
         self.register_buffer("var", torch.ones(dim, dtype=torch.float64))
         self.register_buffer("count", torch.tensor(eps, dtype=torch.float64))
@@ -66,21 +77,27 @@ class RunningNorm(nn.Module):
         self.count = total
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = (x - self.mean.to(x.dtype)) / torch.sqrt(self.var.to(x.dtype) + 1e-8)
+        std = torch.sqrt(self.var.to(x.dtype) + 1e-8)
+        if self.min_std > 0:
+            std = std.clamp_min(self.min_std)
+        y = (x - self.mean.to(x.dtype)) / std
         return y.clamp(-self.clip, self.clip)
 
 
 class StateHash(nn.Module):
     """Autoencoder + SimHash: states (B, in_dim) -> cluster ids (B,) in [0, 2^bits)."""
 
-    def __init__(self, in_dim: int, cfg: StateHashConfig | None = None, seed: int = 0):
+    def __init__(
+        self, in_dim: int, cfg: StateHashConfig | None = None, seed: int = 0, min_std: float = 0.0
+    ):
+        """`min_std`: the input normaliser's std floor, in the states' units."""
         super().__init__()
         cfg = cfg or StateHashConfig()
         if cfg.bits is None:  # left open and not resolved by the caller: the paper's 5
             cfg = dataclasses.replace(cfg, bits=5)
         self.cfg = cfg
         h, d = cfg.hidden, cfg.code_dim
-        self.norm = RunningNorm(in_dim)
+        self.norm = RunningNorm(in_dim, min_std=min_std)
         self.encoder = nn.Sequential(
             nn.Linear(in_dim, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(), nn.Linear(h, d)
         )

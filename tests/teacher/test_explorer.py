@@ -267,6 +267,35 @@ def test_points_in_box_frames_matches_the_direct_transform():
     assert torch.allclose(points_in_box_frames(pts, boxes), want, atol=1e-6)
 
 
+def test_hash_ignores_millimetre_jitter_of_a_coordinate_that_hardly_varies():
+    """A box sliding on the floor: its height varies by 0.3 mm (contact settling) while x
+    spans metres. The normaliser's std floor (a fraction of the object's size) keeps a 1 mm
+    settling from moving the state to another cluster; without it nearly every state moves."""
+    gen = torch.Generator().manual_seed(1)
+    pts = torch.rand(32, 3, generator=gen) * 2 - 1  # a 2 m object's hash points
+    n = 2048
+    x = torch.where(torch.rand(n, generator=gen) < 0.5, -3.0, 3.0) + torch.randn(n, generator=gen)
+    z = 1 + 3e-4 * torch.randn(n, generator=gen)
+    current = pts + torch.stack([x, torch.zeros(n), z], 1)[:, None]
+    goal = (pts + torch.tensor([0.0, 0.0, 1.0])).expand(n, -1, -1)
+    states = torch.cat([current, goal], 1)
+    moved = states.clone()
+    moved[:, :32, 2] += 0.001
+
+    def moved_fraction(min_std: float) -> float:
+        h = StateHash(192, StateHashConfig(bits=5), seed=0, min_std=min_std)
+        h.observe(states.reshape(n, -1)[:1024])
+        h.fold_new_states()
+        a, b = (h.hash(s.reshape(n, -1)[1024:]) for s in (states, moved))
+        return float((a != b).float().mean())
+
+    assert moved_fraction(0.0) > 0.5
+    assert moved_fraction(0.05 * 2.0) < 0.1
+    with BatchedSim("box_push", num_envs=2, threads=1) as sim:  # the floor: 5% of the 2 m box
+        ce = ContactExplorer(explore_context(sim))
+    assert ce.hash.norm.min_std == pytest.approx(0.05 * 2.0, rel=0.05)
+
+
 def test_hash_length_is_the_tasks_unless_the_config_sets_it():
     with BatchedSim(BoxPush(BoxPushConfig(state_hash_bits=2)), num_envs=2, threads=1) as sim:
         ctx = explore_context(sim)
