@@ -53,6 +53,7 @@ VARIANTS = {
     "no_spin": {"spin_s": 0.0},  # sleep only, no busy-wait before the deadline
     "free_phase": {"phase_lock": False},  # ticks at a random phase of the camera stream
     "lock_late": {"phase_margin_s": 0.008},  # phase-locked 6 ms later than the default
+    "gc_unfrozen": {"freeze_gc": False},  # Python's garbage collector as it comes
 }
 
 
