@@ -2,7 +2,8 @@
 
 For each task at N copies: control steps per second (all copies together) of
 `BatchedSim.step` (controller + physics + reads + observations + rewards) and of raw
-`mj_step` on the same copies (physics only), with 1 and 2 worker threads, in one run.
+`mj_step` on the same copies (physics only, sensors off), with 1 and 2 worker threads, in one
+run, the two stepping alternately.
 Targets on the 2-core machine: batched/raw >= 0.8, and 2 threads >= 1.7x one thread.
 """
 
@@ -24,38 +25,39 @@ from pipeline.sim.tasks import TASKS
 def measure(task: str, num_envs: int, threads: int, steps: int) -> tuple[float, float]:
     """(batched, raw) control steps per second over all copies, on identical physics.
 
-    The raw run replays, on a fresh batch with the same seed, the actuator targets the batched
-    run's controllers computed: the same contacts and solver work, minus everything else.
+    Two batches with the same seed: one runs `BatchedSim.step` (controller + physics + reads +
+    observations + rewards), the other `raw_step` with the actuator targets the first one's
+    controllers just computed (the same contacts and solver work, physics only, sensors off).
+    The two alternate step by step, so a slow spell of this noisy machine hits both alike.
     """
     gen = torch.Generator().manual_seed(0)
     actions = [torch.rand(num_envs, 64, generator=gen) * 2 - 1 for _ in range(steps + 2)]
     sim = BatchedSim(task, num_envs=num_envs, seed=0, threads=threads)
+    raw = BatchedSim(task, num_envs=num_envs, seed=0, threads=threads)
     a_dim = sim.task.action_dim
     sim.reset()
-    ctrl_log = []
+    raw.reset()
+    t_batched = t_raw = 0.0
     for k, a in enumerate(actions):
-        if k == 2:  # after two warm-up steps
-            t0 = time.perf_counter()
+        t0 = time.perf_counter()
         sim.step(a[:, :a_dim])
-        ctrl_log.append(np.stack([d.ctrl.copy() for d in sim.datas]))
-    batched = num_envs * steps / (time.perf_counter() - t0)
+        t1 = time.perf_counter()
+        ctrl = np.stack([d.ctrl for d in sim.datas])
+        t2 = time.perf_counter()
+        raw.raw_step(ctrl)
+        t3 = time.perf_counter()
+        if k >= 2:  # after two warm-up steps
+            t_batched += t1 - t0
+            t_raw += t3 - t2
     sim.close()
-
-    sim = BatchedSim(task, num_envs=num_envs, seed=0, threads=threads)
-    sim.reset()
-    for k, ctrl in enumerate(ctrl_log):
-        if k == 2:
-            t0 = time.perf_counter()
-        sim.raw_step(ctrl)
-    raw = num_envs * steps / (time.perf_counter() - t0)
-    sim.close()
-    return batched, raw
+    raw.close()
+    return num_envs * steps / t_batched, num_envs * steps / t_raw
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--num-envs", type=int, default=64)
-    p.add_argument("--steps", type=int, default=20, help="batched steps per measurement")
+    p.add_argument("--steps", type=int, default=40, help="batched steps per measurement")
     p.add_argument("--repeats", type=int, default=5, help="median over this many runs")
     p.add_argument("--tasks", nargs="*", default=sorted(TASKS))
     p.add_argument("--out", type=Path, default=Path("data/benchmarks/sim_throughput.json"))

@@ -415,6 +415,7 @@ class EpisodeMonitor:
         """One control period of simulated time has passed: update success and failure."""
         sim, task, cfg = self.sim, self.sim.task, self.sim.task.cfg
         sim._read(0)
+        sim.task.contact_reads(sim.buf)
         sim._observe()
         r, dist = sim._obs["reads"], sim._obs["kp_dist"]
         tip = ((r["kp_force"] > cfg.contact_force) & sim.keypoint_is_tip).any(dim=1)

@@ -98,6 +98,10 @@ class BatchedSim:
         self._all_ids = list(range(n))
         self._qacc = self.cfg.max_qacc
         self._substeps = self.cfg.substeps
+        # Sensors (every per-step read) are computed on the last physics step of a control
+        # step only: the earlier ones would be overwritten unread (10-14% of a physics step).
+        self._flags = int(self.task.model.opt.disableflags)
+        self._flags_no_sensors = self._flags | int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         base = self.task.model
         self.models = [copy.deepcopy(base) for _ in range(n)]
         self.datas = [mujoco.MjData(m) for m in self.models]
@@ -177,7 +181,11 @@ class BatchedSim:
         # Only slices and C calls here: this runs with the GIL held except inside mj_step.
         m, d = self.models[i], self.datas[i]
         d.ctrl[:] = self._ctrl[i]
-        mujoco.mj_step(m, d, nstep=self._substeps)
+        if self._substeps > 1:
+            m.opt.disableflags = self._flags_no_sensors
+            mujoco.mj_step(m, d, nstep=self._substeps - 1)
+            m.opt.disableflags = self._flags
+        mujoco.mj_step(m, d)
         w = d.warning.number  # MuJoCo flags (and resets) NaN/huge qpos, qvel, qacc itself
         # `not (x <= limit)` is also true for NaN.
         if w[_BADQPOS] or w[_BADQVEL] or w[_BADQACC] or not np.abs(d.qacc).max() <= self._qacc:
@@ -189,6 +197,7 @@ class BatchedSim:
     def reset(self) -> StepResult:
         """Reset every copy; returns observations with zero rewards."""
         self._map(self._reset_copy)
+        self.task.contact_reads(self.buf)
         everyone = torch.ones(self.num_envs, dtype=torch.bool)
         self.reward_state.reset(everyone, self.cfg)
         self.steps.zero_()
@@ -322,10 +331,13 @@ class BatchedSim:
         self._ctrl = self.controller.compute(reads, a.double().numpy())
         # Phase: physics and per-copy reads, in the worker threads.
         self._map(self._step_copy)
+        self.task.contact_reads(self.buf)
         unstable = torch.from_numpy(self._unstable.copy())
         if unstable.any():
             # Their reads are stale or garbage: reset now so the rewards below see sane values.
-            self._map(self._reset_copy, np.flatnonzero(self._unstable))
+            bad = np.flatnonzero(self._unstable)
+            self._map(self._reset_copy, bad)
+            self.task.contact_reads(self.buf, bad)
             self.reward_state.reset(unstable, self.cfg)
         self.prev_action = a
         self.steps += 1
@@ -356,6 +368,7 @@ class BatchedSim:
             ids = np.flatnonzero(done.numpy() & ~self._unstable)
             if len(ids):
                 self._map(self._reset_copy, ids)
+                self.task.contact_reads(self.buf, ids)
             self.reward_state.reset(done, self.cfg)
             self.steps[done] = 0
             self.prev_action = torch.where(done[:, None], torch.zeros_like(a), a)
@@ -363,11 +376,17 @@ class BatchedSim:
         return self._result(reward, terms, success, terminated, truncated, info, explore)
 
     def raw_step(self, ctrl: np.ndarray | None = None) -> None:
-        """Physics only, optionally with (N, nu) actuator targets: the benchmark's baseline."""
+        """Physics only, optionally with (N, nu) actuator targets: the benchmark's baseline.
+
+        Sensors are off (they are the step's reads), so this is the physics alone.
+        """
 
         def one(i: int) -> None:
+            m, d = self.models[i], self.datas[i]
             if ctrl is not None:
-                self.datas[i].ctrl[:] = ctrl[i]
-            mujoco.mj_step(self.models[i], self.datas[i], nstep=self.cfg.substeps)
+                d.ctrl[:] = ctrl[i]
+            m.opt.disableflags = self._flags_no_sensors
+            mujoco.mj_step(m, d, nstep=self.cfg.substeps)
+            m.opt.disableflags = self._flags
 
         self._map(one)

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -274,3 +275,88 @@ def test_box_push_starts_need_the_same_face_of_the_box():
         faces = {tuple(v.round().int().tolist()) for v in local}
         assert len(faces) == (1 if mirrored else 2), faces
         sim.close()
+
+
+def _contact_reads_from_mjdata(task, model, data):
+    """Reference: the contact reads computed from MjData's contact list, one contact at a time."""
+    kp_force = np.zeros(task.num_keypoints)
+    groups = np.zeros(len(task.contact_groups))
+    links = task.tactile_geom_links(model)
+    tactile = np.zeros(0 if links is None else int(links.max()) + 1)
+    target = set(task.target_geoms.tolist())
+    f6 = np.zeros(6)
+    for c in range(data.ncon):
+        g1, g2 = (int(g) for g in data.contact.geom[c])
+        mujoco.mj_contactForce(model, data, c, f6)
+        for k, ids in enumerate(task.contact_groups.values()):
+            if (g1 in target and g2 in ids) or (g2 in target and g1 in ids):
+                groups[k] = 1
+        if links is not None:
+            for g in (g1, g2):
+                if links[g] >= 0:
+                    tactile[links[g]] = 1
+        if (g1 in target) == (g2 in target):
+            continue
+        other = g2 if g1 in target else g1
+        kps = np.flatnonzero(task.kp_bodies == model.geom_bodyid[other])
+        if len(kps):
+            d = data.site_xpos[task.kp_sites[kps]] - data.contact.pos[c]
+            kp_force[kps[np.argmin((d * d).sum(1))]] += np.linalg.norm(f6[:3])
+    return kp_force, groups, tactile
+
+
+@pytest.mark.parametrize("name", ["box_push", "singulation", "retrieval"])
+def test_contact_sensor_reads_match_the_contact_list(name):
+    # The reads come from MuJoCo's contact sensors; they must agree with a pass over
+    # data.contact after the same step: forces per keypoint, group bits and tactile bits.
+    n = 4
+    sim = BatchedSim(name, num_envs=n, seed=3, threads=1)
+    sim.reset()
+    gen = torch.Generator().manual_seed(0)
+    policy = PressAndDrag(sim) if name == "singulation" else None
+    seen_force = seen_group = 0
+    for step in range(40):
+        if policy is not None:
+            a = policy()
+        elif name == "box_push":
+            # Drive the ball into the box (it starts 3 m to either side, 3 m below).
+            box = sim._obs["reads"]["obj_pos"][:, :2]
+            ball = sim._obs["reads"]["ball_q"]
+            a = (box - ball).clamp(-1, 1)
+        else:  # retrieval: lower the hand into the bin, fingers at random
+            a = torch.rand(n, sim.task.action_dim, generator=gen) * 2 - 1
+            a[:, :6] = torch.tensor([0.0, 0.0, -1.0, 0.0, 0.0, 0.0])
+        sim.step(a)
+        for i in range(n):
+            m, d = sim.models[i], sim.datas[i]
+            kp_force, groups, tactile = _contact_reads_from_mjdata(sim.task, m, d)
+            if sim.steps[i] == 0:
+                continue  # just reset: the reads are the new episode's, the data too, skip
+            assert np.allclose(sim.buf["kp_force"][i], kp_force, rtol=1e-6, atol=1e-6), (step, i)
+            assert np.array_equal(sim.buf["target_contact"][i] > 0, groups > 0), (step, i)
+            if len(tactile):
+                assert np.array_equal(sim.buf["tactile"][i] > 0, tactile > 0), (step, i)
+            seen_force += int((kp_force > 0).any())
+            seen_group += int(groups.any())
+    assert seen_force > 0, "the rollout never made a keypoint contact: the test checks nothing"
+    assert seen_group > 0
+    sim.close()
+
+
+def test_sensors_computed_once_per_control_step_change_nothing():
+    # The batch turns sensors off for all but the last physics step of a control step. The
+    # trajectory and the reads must be those of stepping with sensors on throughout.
+    sim = BatchedSim("retrieval", num_envs=2, seed=4, threads=1)
+    sim.reset()
+    m, d = sim.models[0], sim.datas[0]
+    ref = mujoco.MjData(m)
+    mujoco.mj_copyData(ref, m, d)
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(5):
+        sim.step(torch.rand(2, sim.task.action_dim, generator=gen) * 2 - 1)
+        ref.ctrl[:] = d.ctrl
+        mujoco.mj_step(m, ref, nstep=sim.cfg.substeps)
+        assert np.array_equal(ref.qpos, d.qpos)
+        assert np.array_equal(ref.sensordata, d.sensordata)
+    assert m.opt.disableflags == sim.task.model.opt.disableflags  # restored after the step
+    sim.close()

@@ -1,7 +1,9 @@
 """What every task shares: the config, the per-copy MuJoCo reads, and the paper's reward template.
 
 A task is split along the line between MuJoCo and torch:
-- per copy, in a worker thread (numpy on one MjData): `reset_copy`, `apply_action`, `read_copy`;
+- per copy, in a worker thread (numpy on one MjData): `reset_copy`, `read_copy` (a copy of the
+  sensordata: MuJoCo's sensors, contact sensors included, do the reading in C);
+- for the whole batch, in numpy: `contact_reads` (keypoint forces, contact and tactile bits);
 - for the whole batch, in torch: the observation groups, the reward terms and success.
 
 The reward template is the appendix's "Task-Specific Rewards" for the single-hand tasks:
@@ -14,7 +16,6 @@ n_t = c_t * [d_goal <= d_thres] holds, and the success bonus once it has held fo
 
 from __future__ import annotations
 
-import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -24,6 +25,14 @@ import numpy as np
 import torch
 
 from pipeline.sim.objects import ObjectShape, SurfaceModel, build_surface
+
+# Contacts each keypoint-carrying link reports per step: its strongest ones (a fingertip on a
+# face has 1-2, a capsule lying on an edge up to 4; weaker ones beyond these are dropped).
+CONTACT_SLOTS = 4
+_CON_FOUND = 1 << int(mujoco.mjtConDataField.mjCONDATA_FOUND)
+_CON_FORCE = 1 << int(mujoco.mjtConDataField.mjCONDATA_FORCE)
+_CON_POS = 1 << int(mujoco.mjtConDataField.mjCONDATA_POS)
+_REDUCE_MAXFORCE = 2  # contact sensor `reduce="maxforce"`: the slots hold the strongest contacts
 
 
 @dataclass(frozen=True)
@@ -154,6 +163,9 @@ class Task(ABC):
             raise TypeError(f"{self.name} needs a {self.Config.__name__}, got {type(self.cfg)}")
         spec = self.build_spec()
         self.add_sensors(spec)
+        # A first compile resolves names to ids, which say what the contact sensors watch.
+        self._resolve(spec.compile())
+        self.add_contact_sensors(spec)
         self.spec = spec
         self.model = spec.compile()
         self._resolve(self.model)
@@ -238,23 +250,22 @@ class Task(ABC):
         self.kp_tip = np.asarray(self.keypoint_is_tip(), dtype=bool)
         # body id -> keypoints on that body, for attributing contact forces.
         self._body_kps = {int(b): np.flatnonzero(self.kp_bodies == b) for b in set(self.kp_bodies)}
-        self._is_kp_body = np.zeros(model.nbody, dtype=bool)
-        self._is_kp_body[self.kp_bodies] = True
         self.contact_groups = {
             g: np.array(sorted({model.geom(n).id for n in names}), dtype=np.int64)
             for g, names in self.contact_group_geoms(model).items()
         }
-        self._geom_group = np.full((len(self.contact_groups), model.ngeom), False)
-        for gi, ids in enumerate(self.contact_groups.values()):
-            self._geom_group[gi, ids] = True
-        self._is_target_geom = np.zeros(model.ngeom, dtype=bool)
-        self._is_target_geom[self.target_geoms] = True
         self.obstacle_geom_ids = np.array(
             [model.geom(n).id for n in self.obstacle_geoms()], dtype=np.int64
         )
         self._resolve_sensors(model)
         self.num_sensordata = model.nsensordata
-        self._build_contact_tables(model)
+        self._contact_plan = self._plan_contact_sensors(model)
+        if (
+            self._contact_plan
+            and mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, self._contact_plan[0]["name"])
+            >= 0
+        ):
+            self._resolve_contact_sensors(model)
 
     @abstractmethod
     def keypoint_site_names(self) -> list[str]:
@@ -316,7 +327,6 @@ class Task(ABC):
     def read_copy(self, model: mujoco.MjModel, data: mujoco.MjData, buf: dict, i: int) -> None:
         """Read copy i's state into row i of the batch buffers (the GIL is held: keep it lean)."""
         buf["sensors"][i] = data.sensordata
-        self._read_contacts(model, data, buf, i)
 
     def read_static(self, model: mujoco.MjModel, data: mujoco.MjData, buf: dict, i: int) -> None:
         """Reads that change only at a reset: obstacle boxes (the clutter is placed at reset)."""
@@ -329,66 +339,145 @@ class Task(ABC):
         """(ngeom,) tactile link index of each geom (-1: none), or None without tactile reads."""
         return None
 
-    def _build_contact_tables(self, model: mujoco.MjModel) -> None:
-        """Geom-pair lookup tables, so a copy's contact pass is a few vectorised numpy ops."""
-        ng = model.ngeom
-        tg = self.target_geoms
-        # Bit k: the target touches contact group k.
-        self._pair_group = np.zeros((ng, ng), dtype=np.int64)
+    # ----- contacts, read by MuJoCo's contact sensors ------------------------------------
+    def _plan_contact_sensors(self, model: mujoco.MjModel) -> list[dict]:
+        """The contact sensors behind `kp_force`, `target_contact` and `tactile`.
+
+        MuJoCo matches contacts and computes their forces in C inside `mj_step` (the sensors
+        see the same contacts and constraint forces as `data.contact` after the step), so a
+        copy's per-step read is one copy of `sensordata` and the rest is batched numpy
+        (`contact_reads`). Three kinds, all against the body named `target` unless noted:
+        - `contact_kp/<j>`: each keypoint-carrying body; the force (contact frame) of its
+          `CONTACT_SLOTS` strongest contacts, plus their positions when the body carries several
+          keypoints (the force goes to the keypoint nearest to each contact point);
+        - `contact_group/<k>/<j>`: each geom of contact group k; whether it touches the target;
+        - `contact_tactile/<l>/<j>`: each body of tactile link l; whether it touches anything.
+        """
+        name = model.body(self.target_body).name
+        plan = []
+        for j, b in enumerate(sorted(self._body_kps)):
+            data = _CON_FORCE | (_CON_POS if len(self._body_kps[b]) > 1 else 0)
+            plan.append(
+                dict(
+                    name=f"contact_kp/{j}",
+                    objtype="BODY",
+                    objname=model.body(b).name,
+                    refname=name,
+                    data=data,
+                    num=CONTACT_SLOTS,
+                    body=int(b),
+                )
+            )
         for k, ids in enumerate(self.contact_groups.values()):
-            for t in tg:
-                self._pair_group[t, ids] |= 1 << k
-                self._pair_group[ids, t] |= 1 << k
-        # Contacts whose force belongs to a keypoint: target against a keypoint-carrying link.
-        kp_geoms = np.flatnonzero(self._is_kp_body[model.geom_bodyid])
-        self._pair_kp = np.zeros((ng, ng), dtype=bool)
-        for t in tg:
-            self._pair_kp[t, kp_geoms] = True
-            self._pair_kp[kp_geoms, t] = True
-        # Bit l: tactile link l touches anything (robot-robot contacts are disabled).
+            for j, g in enumerate(ids):
+                plan.append(
+                    dict(
+                        name=f"contact_group/{k}/{j}",
+                        objtype="GEOM",
+                        objname=model.geom(int(g)).name,
+                        refname=name,
+                        data=_CON_FOUND,
+                        num=1,
+                        group=k,
+                    )
+                )
         links = self.tactile_geom_links(model)
         self._num_tactile = 0 if links is None else int(links.max()) + 1
-        self._pair_tactile = np.zeros((ng, ng), dtype=np.int64)
-        if links is not None:
-            for g in np.flatnonzero(links >= 0):
-                self._pair_tactile[g, :] |= 1 << int(links[g])
-                self._pair_tactile[:, g] |= 1 << int(links[g])
-        self._group_bits = np.arange(len(self.contact_groups))
-        self._tactile_bits = np.arange(self._num_tactile)
-        self._single_kp = {b: int(k[0]) for b, k in self._body_kps.items() if len(k) == 1}
+        for li in range(self._num_tactile):
+            bodies = sorted({int(b) for b in model.geom_bodyid[links == li]})
+            for j, b in enumerate(bodies):
+                plan.append(
+                    dict(
+                        name=f"contact_tactile/{li}/{j}",
+                        objtype="BODY",
+                        objname=model.body(b).name,
+                        refname=None,
+                        data=_CON_FOUND,
+                        num=1,
+                        link=li,
+                    )
+                )
+        for s in plan:
+            if not s["objname"]:
+                raise ValueError(f"{self.name}: contact sensor {s['name']} needs a named body/geom")
+        return plan
 
-    def _read_contacts(self, model, data, buf, i) -> None:
-        kp_force = buf["kp_force"][i]
-        kp_force[:] = 0.0
-        n = data.ncon
-        if n == 0:
-            buf["target_contact"][i] = 0.0
-            if self._num_tactile:
-                buf["tactile"][i] = 0.0
-            return
-        geom = data.contact.geom
-        g1, g2 = geom[:, 0], geom[:, 1]
-        bits = np.bitwise_or.reduce(self._pair_group[g1, g2])
-        buf["target_contact"][i] = (bits >> self._group_bits) & 1
+    def add_contact_sensors(self, spec: mujoco.MjSpec) -> None:
+        """Add the planned contact sensors (`_plan_contact_sensors`) to the scene."""
+        for s in self._contact_plan:
+            sensor = spec.add_sensor(
+                name=s["name"],
+                type=mujoco.mjtSensor.mjSENS_CONTACT,
+                objtype=getattr(mujoco.mjtObj, f"mjOBJ_{s['objtype']}"),
+                objname=s["objname"],
+            )
+            if s["refname"] is not None:
+                sensor.reftype = mujoco.mjtObj.mjOBJ_BODY
+                sensor.refname = s["refname"]
+            sensor.intprm = [s["data"], _REDUCE_MAXFORCE if s["num"] > 1 else 0, s["num"]]
+
+    def _resolve_contact_sensors(self, model: mujoco.MjModel) -> None:
+        """Sensordata indices and the small matrices that turn them into the contact reads."""
+        plan = self._contact_plan
+        adr = {s["name"]: int(model.sensor_adr[model.sensor(s["name"]).id]) for s in plan}
+        L = self.num_keypoints
+        # Keypoint forces: (B, S, 3) indices of each kp body's slot forces.
+        kp = [s for s in plan if "body" in s]
+        slots = np.arange(CONTACT_SLOTS)[:, None]
+        rows = []
+        for s in kp:
+            width = 6 if s["data"] & _CON_POS else 3  # per slot: force (3), then pos (3)
+            rows.append(adr[s["name"]] + width * slots + np.arange(3))
+        self._kpf_idx = np.stack(rows)
+        single = [i for i, s in enumerate(kp) if len(self._body_kps[s["body"]]) == 1]
+        self._kpf_single = np.array(single, dtype=np.int64)
+        self._kpf_single_to_kp = np.zeros((len(single), L))
+        for r, i in enumerate(single):
+            self._kpf_single_to_kp[r, self._body_kps[kp[i]["body"]][0]] = 1.0
+        # Bodies with several keypoints: slot positions and the keypoints to choose from.
+        self._kpf_multi = [
+            (i, adr[s["name"]] + 6 * slots + 3 + np.arange(3), self._body_kps[s["body"]])
+            for i, s in enumerate(kp)
+            if len(self._body_kps[s["body"]]) > 1
+        ]
+
+        # Group and tactile bits: a "found" count per sensor, OR-ed per group / link.
+        def found(key: str, n_out: int) -> tuple[np.ndarray, np.ndarray]:
+            rows = [s for s in plan if key in s]
+            idx = np.array([adr[s["name"]] for s in rows], dtype=np.int64)
+            onehot = np.zeros((len(rows), n_out))
+            onehot[np.arange(len(rows)), [s[key] for s in rows]] = 1.0
+            return idx, onehot
+
+        self._group_found = found("group", len(self.contact_groups))
+        self._tactile_found = found("link", self._num_tactile)
+        kp_pos_idx, _ = self.sensor_index["kp_pos"]
+        self._kp_pos_idx = np.arange(model.nsensordata)[kp_pos_idx].reshape(L, 3)
+
+    def contact_reads(self, buf: dict, rows: np.ndarray | None = None) -> None:
+        """Fill `kp_force` (N, L), `target_contact` (N, G) and `tactile` from the sensor rows.
+
+        Batched numpy over the copies in `rows` (all by default), after their `read_copy`.
+        """
+        sel = slice(None) if rows is None else rows
+        sens = buf["sensors"][sel]
+        n = sens.shape[0]
+        f = np.sqrt((sens[:, self._kpf_idx] ** 2).sum(-1))  # (n, B, S) slot force magnitudes
+        kp_force = f[:, self._kpf_single].sum(-1) @ self._kpf_single_to_kp  # (n, L)
+        for i, pos_idx, kps in self._kpf_multi:
+            pos = sens[:, pos_idx]  # (n, S, 3) contact points
+            kp_pos = sens[:, self._kp_pos_idx[kps]]  # (n, K, 3)
+            d2 = ((pos[:, :, None, :] - kp_pos[:, None, :, :]) ** 2).sum(-1)  # (n, S, K)
+            near = d2.argmin(-1)  # (n, S)
+            contrib = np.zeros((n, CONTACT_SLOTS, len(kps)))
+            np.put_along_axis(contrib, near[..., None], f[:, i, :, None], axis=2)
+            kp_force[:, kps] += contrib.sum(1)
+        buf["kp_force"][sel] = kp_force
+        idx, onehot = self._group_found
+        buf["target_contact"][sel] = ((sens[:, idx] > 0) @ onehot) > 0
         if self._num_tactile:
-            tbits = np.bitwise_or.reduce(self._pair_tactile[g1, g2])
-            buf["tactile"][i] = (tbits >> self._tactile_bits) & 1
-        kp_contacts = np.flatnonzero(self._pair_kp[g1, g2])
-        if len(kp_contacts):
-            f6 = np.empty(6)
-            for c in kp_contacts:
-                c = int(c)
-                mujoco.mj_contactForce(model, data, c, f6)
-                mag = math.sqrt(f6[0] * f6[0] + f6[1] * f6[1] + f6[2] * f6[2])
-                a, b = int(g1[c]), int(g2[c])
-                body = int(model.geom_bodyid[b if self._is_target_geom[a] else a])
-                near = self._single_kp.get(body)
-                if near is None:
-                    # The contact belongs to the link's keypoint nearest to the contact point.
-                    kps = self._body_kps[body]
-                    d = data.site_xpos[self.kp_sites[kps]] - data.contact.pos[c]
-                    near = int(kps[np.argmin((d * d).sum(axis=1))])
-                kp_force[near] += mag
+            idx, onehot = self._tactile_found
+            buf["tactile"][sel] = ((sens[:, idx] > 0) @ onehot) > 0
 
     def randomize_copy(
         self, base: mujoco.MjModel, model: mujoco.MjModel, rng: np.random.Generator
