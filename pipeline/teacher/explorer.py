@@ -34,15 +34,17 @@ class ContactExplorerConfig:
     count_weight: Literal["sqrt", "sqrt2"] = "sqrt"  # g(c) = 1/sqrt(c+1); code: 1/sqrt(1+2c)
     contact_distance: float | None = None  # delta_dist (m); None: the task's (paper 0.5 cm)
     contact_force: float | None = None  # delta_force (N); None: the task's (paper 0.01 N)
-    kernel_scale: float | None = None  # delta (m) of the energy kernel; None: the task's
-    #   (0.03 m on the hand tasks, as in the authors' code; the paper gives none)
-    occlusion: Literal["region", "point", "off"] = "region"  # the ray-box occlusion mask,
-    #   tested once per region centre and applied to the region's points (default: 30x
-    #   cheaper, within the cost budget on 2 cores), per surface point (the paper's, exact),
-    #   or off
+    # delta (m) of the energy kernel; None: the task's (0.03 m on the hand tasks, as in the
+    # authors' code; the paper gives none).
+    kernel_scale: float | None = None
+    # The ray-box occlusion mask: tested once per region centre and applied to the region's
+    # points (default: 30x cheaper, within the cost budget on 2 cores), per surface point (the
+    # paper's, exact), or off.
+    occlusion: Literal["region", "point", "off"] = "region"
     occlusion_skip: float = 1e-4  # terms below this fraction of a finger's energy skip the test
-    max_scope: Literal["episode", "cluster_finger"] = "episode"  # paper: one running max per
-    #   episode; authors' code: per (copy, state cluster, finger)
+    # Progress shaping's running maximum. Paper: one per episode; authors' code: one per (copy,
+    # state cluster, finger).
+    max_scope: Literal["episode", "cluster_finger"] = "episode"
     use_contact: bool = True  # False: the `energy_only` ablation
     use_energy: bool = True  # False: the `contact_only` ablation
     state_conditioned: bool = True  # False: the `single_state` ablation (one global counter)

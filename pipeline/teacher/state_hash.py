@@ -27,10 +27,12 @@ class StateHashConfig:
     lr: float = 1e-3
     epochs: int = 1  # passes over the buffer at each update
     batch_size: int = 512
-    buffer_size: int = 1024  # most recent states kept for training (the authors' code trains
-    #                          on each new num_envs x 16 batch: 1024 states at N = 64)
-    code_noise: float = 0.0  # U(-a, a) added to the code before binarising in training
-    #                          (the authors' implementation uses 0.3; the paper gives none)
+    # Most recent states kept for training (the authors' code trains on each new num_envs x 16
+    # batch: 1024 states at N = 64).
+    buffer_size: int = 1024
+    # U(-a, a) added to the code before binarising in training (the authors' implementation
+    # uses 0.3; the paper gives none).
+    code_noise: float = 0.0
     # Floor of the input normaliser's std, as a fraction of the object's size (ContactExplorer
     # sets the absolute floor from its object). Without it a coordinate that hardly varies
     # (a box's height while it slides: 0.3 mm std on Box Push) is divided by its own jitter,
