@@ -62,6 +62,11 @@ class TeacherConfig:
     eval_envs: int = 32  # copies (= episodes) per evaluation
     checkpoint_seconds: float = 60.0  # also at every evaluation and at the end
     bonus_weight: float = 1.0  # reward = task reward + weight * bonus
+    # The first episode of each copy ends after a random number of steps (its time-out, which
+    # is bootstrapped), so the copies' episodes are spread over their phases. Without it all
+    # copies start together, and every 16-step rollout holds one phase of the episode only
+    # (on Box Push the contact rate then swung between 0 and 0.25 from one update to the next).
+    stagger_starts: bool = True
     progress: bool = True  # progress bar
     ppo: PPOConfig = field(default_factory=PPOConfig)
     # ContactExplorer settings (its variants too); paper values by default.
@@ -98,6 +103,13 @@ def paper_figures(evals: list[tuple[int, float]], total_steps: int) -> dict[str,
 
 
 @torch.no_grad()
+def stagger_episodes(sim, generator: torch.Generator) -> None:
+    """Spread the copies' episodes over their phases: each copy's current episode is set to
+    have run a uniform random number of steps in [0, episode_steps), so it times out early."""
+    horizon = sim.cfg.episode_steps
+    sim.steps[:] = torch.randint(0, horizon, (sim.num_envs,), generator=generator)
+
+
 def evaluate(model, task: str, num_envs: int, seed: int, threads: int) -> dict[str, float]:
     """One deterministic episode on each of `num_envs` fresh copies: success rate, return."""
     from pipeline.sim.batch import BatchedSim
@@ -349,6 +361,11 @@ class TeacherRun:
 
             bar = tqdm(total=cfg.total_steps, initial=self.step, unit="step", dynamic_ncols=True)
         obs = self.sim.reset().privileged
+        if cfg.stagger_starts:
+            # Seeded apart per (re)start, like the fresh episodes of a resume.
+            stagger_episodes(
+                self.sim, torch.Generator().manual_seed(cfg.seed + 7919 * self.iteration)
+            )
         tally = {"ep_return": torch.zeros(cfg.num_envs), "recent": deque(maxlen=RECENT)}
         tally |= {"bonus": 0.0, "terms": {}, "steps": 0}
         self._t_start = time.perf_counter()

@@ -128,3 +128,24 @@ def test_a_non_finite_bonus_stops_the_run_and_keeps_the_last_checkpoint(tmp_path
     with pytest.raises(FloatingPointError, match=r"non-finite reward.*intact"):
         run.run()
     assert ckpt.read_bytes() == before
+
+
+def test_staggered_starts_spread_the_first_episodes_over_their_phases():
+    from pipeline.sim.batch import BatchedSim
+    from pipeline.sim.tasks.box_push import BoxPush, BoxPushConfig
+    from pipeline.teacher.train import stagger_episodes
+
+    horizon = 20
+    sim = BatchedSim(BoxPush(BoxPushConfig(episode_steps=horizon)), num_envs=32, seed=0, threads=1)
+    sim.reset()
+    stagger_episodes(sim, torch.Generator().manual_seed(0))
+    first_end = torch.full((32,), -1)
+    for t in range(horizon):
+        res = sim.step(torch.zeros(32, 2))
+        done = res.terminated | res.truncated
+        first_end = torch.where((first_end < 0) & done, torch.tensor(t + 1), first_end)
+    assert (first_end > 0).all()  # every first episode ended within one horizon
+    assert len(set(first_end.tolist())) >= 10  # at many different steps, not all together
+    # After that every copy runs full episodes again.
+    assert (sim.steps < horizon).all()
+    sim.close()
