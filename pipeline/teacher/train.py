@@ -102,7 +102,6 @@ def paper_figures(evals: list[tuple[int, float]], total_steps: int) -> dict[str,
     }
 
 
-@torch.no_grad()
 def stagger_episodes(sim, generator: torch.Generator) -> None:
     """Spread the copies' episodes over their phases: each copy's current episode is set to
     have run a uniform random number of steps in [0, episode_steps), so it times out early."""
@@ -110,6 +109,7 @@ def stagger_episodes(sim, generator: torch.Generator) -> None:
     sim.steps[:] = torch.randint(0, horizon, (sim.num_envs,), generator=generator)
 
 
+@torch.no_grad()
 def evaluate(model, task: str, num_envs: int, seed: int, threads: int) -> dict[str, float]:
     """One deterministic episode on each of `num_envs` fresh copies: success rate, return."""
     from pipeline.sim.batch import BatchedSim
