@@ -19,8 +19,33 @@ import json
 import statistics
 from pathlib import Path
 
+import torch
+
+from pipeline.sim.batch import BatchedSim
 from pipeline.teacher.explorer import ContactExplorerConfig
-from pipeline.teacher.train import TeacherConfig, TeacherRun
+from pipeline.teacher.train import TeacherConfig, TeacherRun, load_teacher
+
+
+@torch.no_grad()
+def box_push_success_by_start(policy: Path, episodes: int = 64, seed: int = 20_000):
+    """Deterministic success of a Box Push policy from the -x and from the +x start.
+
+    The diagnostic's point is whether a method solves both starts; the overall rate cannot
+    tell one side solved (50%) from both half solved.
+    """
+    model, _ = load_teacher(policy, "box_push")
+    with BatchedSim("box_push", num_envs=episodes, seed=seed, threads=1) as sim:
+        res = sim.reset()
+        side = res.explore["object_pose"][:, 0] > 0
+        finished = torch.zeros(episodes, dtype=torch.bool)
+        success = torch.zeros(episodes, dtype=torch.bool)
+        for _ in range(sim.cfg.episode_steps + 1):
+            res = sim.step(model.act(res.privileged, deterministic=True))
+            success |= res.success & ~finished
+            finished |= res.terminated | res.truncated
+            if finished.all():
+                break
+    return float(success[~side].float().mean()), float(success[side].float().mean())
 
 
 def main() -> None:
@@ -61,14 +86,19 @@ def main() -> None:
             else:
                 resume = (cfg.run_dir() / "last.safetensors").exists()
                 summary = TeacherRun(TeacherConfig(**{**vars(cfg), "resume": resume})).run()
-            rows.append(summary)
             s70 = summary["steps_to_70pct"]
+            sides = ""
+            if args.task == "box_push":
+                left, right = box_push_success_by_start(cfg.run_dir() / "best.safetensors")
+                summary["success_by_start"] = {"-x": left, "+x": right}
+                sides = f"  (best policy: -x start {100 * left:3.0f}%, +x {100 * right:3.0f}%)"
+            rows.append(summary)
             print(
                 f"{args.task} {method:<17} seed {seed}: best {100 * summary['best_success']:5.1f}%"
                 f"  final {100 * summary['evals'][-1][1]:5.1f}%"
                 f"  at 40% {100 * (summary['success_at_40pct'] or 0):5.1f}%"
                 f"  steps to 70% {'-' if s70 is None else f'{s70:,}'}"
-                f"  ({summary['steps']:,} steps, {summary['wall_s'] / 60:.1f} min)",
+                f"  ({summary['steps']:,} steps, {summary['wall_s'] / 60:.1f} min){sides}",
                 flush=True,
             )
     print("mean over seeds:")
