@@ -69,16 +69,21 @@ def main() -> None:
     print(f"{'task':<12} {'thr':>3} {'batched':>9} {'raw':>9} {'batched/raw':>11}")
     for name in args.tasks:
         row = {}
+        # This machine is noisy: repeat, 1 and 2 threads back to back in each repeat, and keep
+        # the median of each figure (the speed-ups from pairs measured close together).
+        runs = {1: [], 2: []}
+        for _ in range(args.repeats):
+            for threads in (1, 2):
+                runs[threads].append(measure(name, args.num_envs, threads, args.steps))
         for threads in (1, 2):
-            # This machine is noisy: repeat and keep the median of each figure.
-            runs = [measure(name, args.num_envs, threads, args.steps) for _ in range(args.repeats)]
-            batched = float(np.median([b for b, _ in runs]))
-            raw = float(np.median([r for _, r in runs]))
-            ratio = float(np.median([b / r for b, r in runs]))
+            batched = float(np.median([b for b, _ in runs[threads]]))
+            raw = float(np.median([r for _, r in runs[threads]]))
+            ratio = float(np.median([b / r for b, r in runs[threads]]))
             row[f"threads{threads}"] = {"batched": batched, "raw": raw, "ratio": ratio}
             print(f"{name:<12} {threads:>3} {batched:>9.0f} {raw:>9.0f} {ratio:>11.2f}")
-        row["thread_speedup_batched"] = row["threads2"]["batched"] / row["threads1"]["batched"]
-        row["thread_speedup_raw"] = row["threads2"]["raw"] / row["threads1"]["raw"]
+        pairs = list(zip(runs[1], runs[2], strict=True))
+        row["thread_speedup_batched"] = float(np.median([b2 / b1 for (b1, _), (b2, _) in pairs]))
+        row["thread_speedup_raw"] = float(np.median([r2 / r1 for (_, r1), (_, r2) in pairs]))
         print(
             f"{name:<12} 2-thread speed-up: batched {row['thread_speedup_batched']:.2f}x, "
             f"raw {row['thread_speedup_raw']:.2f}x"
