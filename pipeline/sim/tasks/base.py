@@ -353,49 +353,47 @@ class Task(ABC):
         - `contact_group/<k>/<j>`: each geom of contact group k; whether it touches the target;
         - `contact_tactile/<l>/<j>`: each body of tactile link l; whether it touches anything.
         """
-        name = model.body(self.target_body).name
+        target = model.body(self.target_body).name
         plan = []
-        for j, b in enumerate(sorted(self._body_kps)):
-            data = _CON_FORCE | (_CON_POS if len(self._body_kps[b]) > 1 else 0)
+
+        def add(name, objtype, objname, refname, data, num=1, **tag) -> None:
             plan.append(
                 dict(
-                    name=f"contact_kp/{j}",
-                    objtype="BODY",
-                    objname=model.body(b).name,
-                    refname=name,
+                    name=name,
+                    objtype=objtype,
+                    objname=objname,
+                    refname=refname,
                     data=data,
-                    num=CONTACT_SLOTS,
-                    body=int(b),
+                    num=num,
+                    **tag,
                 )
             )
+
+        for j, b in enumerate(sorted(self._body_kps)):
+            data = _CON_FORCE | (_CON_POS if len(self._body_kps[b]) > 1 else 0)
+            add(f"contact_kp/{j}", "BODY", model.body(b).name, target, data, CONTACT_SLOTS, body=b)
         for k, ids in enumerate(self.contact_groups.values()):
             for j, g in enumerate(ids):
-                plan.append(
-                    dict(
-                        name=f"contact_group/{k}/{j}",
-                        objtype="GEOM",
-                        objname=model.geom(int(g)).name,
-                        refname=name,
-                        data=_CON_FOUND,
-                        num=1,
-                        group=k,
-                    )
+                add(
+                    f"contact_group/{k}/{j}",
+                    "GEOM",
+                    model.geom(int(g)).name,
+                    target,
+                    _CON_FOUND,
+                    group=k,
                 )
         links = self.tactile_geom_links(model)
         self._num_tactile = 0 if links is None else int(links.max()) + 1
         for li in range(self._num_tactile):
             bodies = sorted({int(b) for b in model.geom_bodyid[links == li]})
             for j, b in enumerate(bodies):
-                plan.append(
-                    dict(
-                        name=f"contact_tactile/{li}/{j}",
-                        objtype="BODY",
-                        objname=model.body(b).name,
-                        refname=None,
-                        data=_CON_FOUND,
-                        num=1,
-                        link=li,
-                    )
+                add(
+                    f"contact_tactile/{li}/{j}",
+                    "BODY",
+                    model.body(b).name,
+                    None,
+                    _CON_FOUND,
+                    link=li,
                 )
         for s in plan:
             if not s["objname"]:
