@@ -169,6 +169,7 @@ class Task(ABC):
         self.spec = spec
         self.model = spec.compile()
         self._resolve(self.model)
+        self._resolve_contact_sensors(self.model)
         self.surface: SurfaceModel = build_surface(
             self.target_shape,
             num_points=self.cfg.surface_points,
@@ -260,12 +261,6 @@ class Task(ABC):
         self._resolve_sensors(model)
         self.num_sensordata = model.nsensordata
         self._contact_plan = self._plan_contact_sensors(model)
-        if (
-            self._contact_plan
-            and mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, self._contact_plan[0]["name"])
-            >= 0
-        ):
-            self._resolve_contact_sensors(model)
 
     @abstractmethod
     def keypoint_site_names(self) -> list[str]:
