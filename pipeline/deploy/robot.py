@@ -156,7 +156,8 @@ class JointDriver(ABC):
 class ActionConverter:
     """22-d actions -> 23 joint targets with the task's own `ArmHandController`.
 
-    The controller reads the flange pose and Jacobian and the arm joints; here they come from
+    The controller reads the flange pose, the arm joints and their world anchors and axes (its
+    Jacobian); here they come from
     forward kinematics of the measured joint positions on a scratch `MjData` (on the simulated
     rig, from the same sensor readings the batched simulation feeds it, so the targets match
     training to rounding). The controller's own state (the integrated commanded flange pose and
@@ -168,8 +169,6 @@ class ActionConverter:
         self.index = task.robot
         self.controller: ArmHandController = task.make_controller(task.model, 1)
         self.scratch = mujoco.MjData(task.model)
-        self._jacp = np.zeros((3, task.model.nv))
-        self._jacr = np.zeros((3, task.model.nv))
         self.joint_low = np.concatenate([self.index.arm_range[:, 0], self.index.hand_range[:, 0]])
         self.joint_high = np.concatenate([self.index.arm_range[:, 1], self.index.hand_range[:, 1]])
 
@@ -194,15 +193,13 @@ class ActionConverter:
     def reads(self, q: np.ndarray) -> dict[str, np.ndarray]:
         """The controller's batch reads (leading dim 1) for measured joints q (23,)."""
         self._kinematics(q)
-        mujoco.mj_comPos(self.model, self.scratch)
-        s, dof = self.index.flange_site, self.index.arm_dof
-        mujoco.mj_jacSite(self.model, self.scratch, self._jacp, self._jacr, s)
-        jac = np.concatenate([self._jacp[:, dof], self._jacr[:, dof]])
+        s, j = self.index.flange_site, self.index.arm_joints
         return {
             "flange_pos": self.scratch.site_xpos[s][None].copy(),
             # Rows are the flange frame's axes, as the FRAME?AXIS sensors give them.
             "flange_axes": self.scratch.site_xmat[s].reshape(1, 3, 3).transpose(0, 2, 1).copy(),
-            "flange_jac": jac[None],
+            "arm_joint_pos": self.scratch.xanchor[j][None].copy(),
+            "arm_joint_axis": self.scratch.xaxis[j][None].copy(),
             "arm_q": q[None, :ARM_DIM].copy(),
         }
 

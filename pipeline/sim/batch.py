@@ -1,20 +1,25 @@
 """N copies of a task stepped by a thread pool, returning batched torch observation groups.
 
 Each copy has its own MjModel (so domain randomisation can differ per copy), MjData and
-controller. Physics and the per-copy numpy reads run in worker threads (`mj_step` releases the
-GIL); everything per step that is not MuJoCo (surface transforms, keypoint distances, rewards)
-is batched torch, so it moves to a GPU unchanged.
+controller. Physics and the per-copy reads (one `sensordata` copy) run in worker threads
+(`mj_step` releases the GIL); everything per step that is not MuJoCo (surface transforms,
+rewards) is batched torch, so it moves to a GPU unchanged. Keypoint-to-surface distances are one
+batched Open3D nearest-neighbour query (a KD-tree over the canonical surface points).
 """
 
 from __future__ import annotations
 
+import atexit
 import copy
+import weakref
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import mujoco
 import numpy as np
+import open3d as o3d
 import torch
 
 from pipeline.sim.tasks import Task, make_task
@@ -28,6 +33,35 @@ _HEALTH_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQVEL,
     mujoco.mjtWarning.mjWARN_BADQACC,
 )
+
+
+class SurfaceIndex:
+    """Exact nearest canonical surface point of many query points: Open3D's KD-tree search.
+
+    One query for all copies' keypoints costs a quarter of the dense (N*L, M) distance matrix
+    and gives the index as well (measured: 0.14 against 0.54 ms, 1.2 ms with the argmin).
+    """
+
+    _live: ClassVar[weakref.WeakSet[SurfaceIndex]] = weakref.WeakSet()
+
+    def __init__(self, points: torch.Tensor):
+        self._nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points.numpy()))
+        self._nns.knn_index()
+        SurfaceIndex._live.add(self)
+
+    def query(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(Q, 3) float32 points -> (Q,) nearest indices (long) and squared distances."""
+        idx, d2 = self._nns.knn_search(o3d.core.Tensor.from_numpy(q.contiguous().numpy()), 1)
+        # Copies, so that no Open3D buffer outlives this call inside a kept torch tensor.
+        return torch.tensor(idx.numpy()[:, 0], dtype=torch.long), torch.tensor(d2.numpy()[:, 0])
+
+    @staticmethod
+    @atexit.register
+    def _release_all() -> None:
+        # Open3D reports every tensor still alive when the process exits as a leak (a warning
+        # block on stderr); drop the KD-trees first.
+        for s in list(SurfaceIndex._live):
+            s._nns = None
 
 
 @dataclass
@@ -94,7 +128,7 @@ class BatchedSim:
         # an idle 2-core machine, 2 beat 1 (retrieval 5100 against 4600 steps/s); on a loaded
         # one (another job on the cores) 1 wins, as thread wake-ups then wait for a core.
         self.torch_threads = torch_threads
-        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self._pool = ThreadPoolExecutor(self.threads - 1) if self.threads > 1 else None
         self._all_ids = list(range(n))
         self._qacc = self.cfg.max_qacc
         self._substeps = self.cfg.substeps
@@ -120,7 +154,7 @@ class BatchedSim:
         self.surface_points = torch.as_tensor(np.array(surf.points), dtype=torch.float32)
         self.surface_normals = torch.as_tensor(np.array(surf.normals), dtype=torch.float32)
         self.surface_regions = torch.as_tensor(np.array(surf.regions), dtype=torch.long)
-        self._pts_sq = (self.surface_points**2).sum(-1)  # (M,)
+        self._surface_index = SurfaceIndex(self.surface_points)  # in the object's frame
         self.keypoint_finger = torch.as_tensor(self.task.kp_finger, dtype=torch.long)
         self.keypoint_is_tip = torch.as_tensor(self.task.kp_tip, dtype=torch.bool)
         self._unstable = np.zeros(n, dtype=bool)
@@ -145,8 +179,13 @@ class BatchedSim:
             for i in it:
                 fn(i)
 
-        for f in [self._pool.submit(run) for _ in range(self.threads)]:
-            f.result()
+        # The calling thread is one of the workers: one thread hand-off fewer per map.
+        futures = [self._pool.submit(run) for _ in range(self.threads - 1)]
+        try:
+            run()
+        finally:  # never return (or raise) while a worker still steps a copy
+            for f in futures:
+                f.result()
 
     def close(self) -> None:
         """Stop the worker threads."""
@@ -217,7 +256,7 @@ class BatchedSim:
         return r
 
     def _observe(self, ids: torch.Tensor | None = None) -> None:
-        """Batched keypoint-to-surface distances from the current reads (torch).
+        """Batched keypoint-to-surface distances from the current reads.
 
         Distances are taken in each object's frame against the canonical points, so the
         (N, M, 3) world surface is only built when a consumer asks for it (`explore`). With
@@ -228,24 +267,22 @@ class BatchedSim:
         scale = torch.from_numpy(self.size_scale).float()[:, None, None]
         if ids is None:
             rot = r["obj_axes"].transpose(1, 2)  # (N, 3, 3): columns are the object's axes
-            g, dist = self._distances(r["kp_pos"], pose, rot, scale)
+            nearest, dist = self._distances(r["kp_pos"], pose, rot, scale)
         else:
             o = self._obs
-            rot, g, dist = o["rot"].clone(), o["g"].clone(), o["kp_dist"].clone()
+            rot, nearest, dist = o["rot"].clone(), o["nearest"].clone(), o["kp_dist"].clone()
             rot[ids] = r["obj_axes"][ids].transpose(1, 2)
-            g_ids, dist[ids] = self._distances(r["kp_pos"][ids], pose[ids], rot[ids], scale[ids])
-            g.view(self.num_envs, -1, g.shape[-1])[ids] = g_ids.view(len(ids), -1, g.shape[-1])
-        self._obs = {"reads": r, "rot": rot, "scale": scale, "g": g, "kp_dist": dist}
+            nearest[ids], dist[ids] = self._distances(
+                r["kp_pos"][ids], pose[ids], rot[ids], scale[ids]
+            )
+        self._obs = {"reads": r, "rot": rot, "scale": scale, "nearest": nearest, "kp_dist": dist}
 
     def _distances(self, kp, pose, rot, scale) -> tuple[torch.Tensor, torch.Tensor]:
-        """(n*L, M) partial squared distances and (n, L) keypoint-to-surface distances."""
-        kp_obj = torch.einsum("nji,nlj->nli", rot, kp - pose[:, None, :3]) / scale
+        """(n, L) index of each keypoint's nearest surface point and the distance to it."""
+        kp_obj = torch.bmm(kp - pose[:, None, :3], rot) / scale  # rot's columns: object axes
         n, L = kp_obj.shape[:2]
-        # |a - b|^2 = |a|^2 + (|b|^2 - 2 a.b): one (n*L, 3) x (3, M) product for all copies;
-        # |a|^2 is constant along M, so it is added after the minimum.
-        g = torch.addmm(self._pts_sq, kp_obj.reshape(n * L, 3), self.surface_points.T, alpha=-2.0)
-        d2 = g.amin(dim=1).reshape(n, L) + (kp_obj * kp_obj).sum(-1)
-        return g, d2.clamp(min=0.0).sqrt() * scale[:, :, 0]
+        nearest, d2 = self._surface_index.query(kp_obj.reshape(n * L, 3))
+        return nearest.view(n, L), d2.view(n, L).clamp(min=0.0).sqrt() * scale[:, :, 0]
 
     @property
     def explore(self) -> LazyGroup:
@@ -257,11 +294,10 @@ class BatchedSim:
         object_rot (N, 3, 3) and object_scale (N,) (domain-randomised size; canonical points
         times scale, rotated, plus position = world points), goal_pose (N, 7), obstacles
         (N, B, 15) boxes as centre (3), half sizes (3) and row-major rotation matrix (9).
-        keypoint_nearest and the world surface are computed on first access.
+        The world surface is computed on first access.
         """
         o, r = self._obs, self._obs["reads"]
-        n, L = r["kp_pos"].shape[:2]
-        pose, rot, scale, g = r["obj_pose"], o["rot"], o["scale"], o["g"]
+        pose, rot, scale = r["obj_pose"], o["rot"], o["scale"]
         pts, nrm = self.surface_points, self.surface_normals
 
         def points() -> torch.Tensor:
@@ -270,21 +306,19 @@ class BatchedSim:
         def normals() -> torch.Tensor:
             return torch.einsum("nij,mj->nmi", rot, nrm)
 
-        def nearest() -> torch.Tensor:
-            return g.argmin(dim=1).reshape(n, L)
-
         eager = {
             "keypoints": r["kp_pos"],
             "keypoint_normals": r["kp_normal"],
             "keypoint_force": r["kp_force"],
             "keypoint_distance": o["kp_dist"],
+            "keypoint_nearest": o["nearest"],
             "object_pose": pose,
             "object_rot": rot,
             "object_scale": scale[:, 0, 0],
             "goal_pose": r["goal_pose"],
             "obstacles": r["obstacles"],
         }
-        lazy = {"keypoint_nearest": nearest, "surface_points": points, "surface_normals": normals}
+        lazy = {"surface_points": points, "surface_normals": normals}
         return LazyGroup(eager, lazy)
 
     def _result(

@@ -42,6 +42,16 @@ def pose_error(pos, mat, target_pos, target_mat) -> np.ndarray:
 _EYE6 = np.eye(6)
 
 
+def flange_jacobian(flange_pos, joint_pos, joint_axis) -> np.ndarray:
+    """(N, 6, 7) flange Jacobian of a chain of hinges from their world anchors and axes.
+
+    flange_pos (N, 3); joint_pos, joint_axis (N, 7, 3). A hinge's column is [axis x (flange -
+    anchor); axis], what `mj_jacSite` gives for the arm's dofs, here for all copies at once.
+    """
+    lin = np.cross(joint_axis, flange_pos[:, None, :] - joint_pos)
+    return np.concatenate([lin, joint_axis], axis=2).transpose(0, 2, 1)
+
+
 def dls_step(jac: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:
     """Damped least squares: dq = J^T (J J^T + d^2 I)^-1 e. jac (..., 6, n), err (..., 6)."""
     jt = np.swapaxes(jac, -1, -2)
@@ -159,13 +169,14 @@ class ArmHandActionConfig:
 class ArmHandController:
     """Batched: action (N, 22) = delta flange pose (6) + delta hand joint targets (16) -> ctrl.
 
-    Per copy (worker threads) it only reads the flange pose and the flange Jacobian that
-    MuJoCo computed during the last step; the targets and the damped-least-squares solve run
-    for all copies at once: one (N, 6, 6) solve instead of N Python-level ones.
+    Everything it reads is a sensor of the task (the flange pose, the arm joints and each
+    joint's anchor and axis), so there is no per-copy work: the Jacobian, the targets and the
+    damped-least-squares solve run for all copies at once, one (N, 6, 6) solve.
     """
 
     action_dim = 22
-    sensor_keys = ("flange_pos", "flange_axes", "arm_q")  # the task's sensors it reads
+    # The task's sensors it reads: flange pose, arm joints, the joints' world anchors and axes.
+    sensor_keys = ("flange_pos", "flange_axes", "arm_q", "arm_joint_pos", "arm_joint_axis")
 
     def __init__(
         self,
@@ -180,20 +191,13 @@ class ArmHandController:
         self.ctrl = np.zeros((n, model.nu))
         self.target_pos = np.zeros((n, 3))
         self.target_mat = np.tile(np.eye(3), (n, 1, 1))
-        self._jacp = [np.zeros((3, model.nv)) for _ in range(n)]
-        self._jacr = [np.zeros((3, model.nv)) for _ in range(n)]
 
     def read_shapes(self) -> dict[str, tuple[int, ...]]:
-        """Per-copy reads the controller needs beyond the task's sensors."""
-        return {"flange_jac": (6, 7)}
+        """Per-copy reads the controller needs beyond the task's sensors: none."""
+        return {}
 
     def read_copy(self, model: mujoco.MjModel, data: mujoco.MjData, buf: dict, i: int) -> None:
-        """The flange Jacobian from MuJoCo's last forward pass (no extra kinematics)."""
-        idx = self.index
-        jp, jr = self._jacp[i], self._jacr[i]
-        mujoco.mj_jacSite(model, data, jp, jr, idx.flange_site)
-        buf["flange_jac"][i, :3] = jp[:, idx.arm_dof]
-        buf["flange_jac"][i, 3:] = jr[:, idx.arm_dof]
+        """Nothing to read per copy: the sensors hold it all."""
 
     def reset_copy(self, i: int, data: mujoco.MjData) -> None:
         """Anchor copy i's commanded pose and targets at its current state."""
@@ -226,7 +230,8 @@ class ArmHandController:
         self.target_pos, self.target_mat = tp, tm
         # One damped-least-squares step from the measured joints towards the commanded pose.
         err = np.concatenate([tp - pos, lead_rot], axis=1)
-        dq = dls_step(reads["flange_jac"], err, cfg.damping)
+        jac = flange_jacobian(pos, reads["arm_joint_pos"], reads["arm_joint_axis"])
+        dq = dls_step(jac, err, cfg.damping)
         big = np.abs(dq).max(axis=1, keepdims=True) / cfg.max_joint_step
         dq = dq / np.maximum(big, 1.0)
         q = np.clip(reads["arm_q"] + dq, idx.arm_range[:, 0], idx.arm_range[:, 1])

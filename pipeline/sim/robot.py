@@ -120,6 +120,9 @@ class ArmNames:
     """Names of the arm's elements inside the compiled model."""
 
     joints: list[str] = field(default_factory=list)
+    # Each joint's body; the joint sits at the body's origin and turns about its z axis, so the
+    # body frame gives the joint's anchor and axis (the flange Jacobian is read from them).
+    links: list[str] = field(default_factory=list)
     actuators: list[str] = field(default_factory=list)
     flange_body: str = "xarm_link7"
     flange_site: str = "flange"
@@ -178,6 +181,7 @@ def build_arm(spec: mujoco.MjSpec, cfg: ArmConfig, base_pos=(0.0, 0.0, 0.0)) -> 
         )
         joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
         names.joints.append(joint.name)
+        names.links.append(body.name)
         # A capsule from this joint's origin to the next one's draws the link.
         if i + 1 < len(rows):
             na, naa, nd = rows[i + 1]
@@ -375,6 +379,7 @@ def build_hand(
 class RobotIndex:
     """Compiled-model addresses of the robot, for fast numpy reads of MjData."""
 
+    arm_joints: np.ndarray  # (7,) joint ids
     arm_qpos: np.ndarray  # (7,) qpos addresses
     arm_dof: np.ndarray  # (7,) dof addresses
     arm_act: np.ndarray  # (7,) actuator ids
@@ -417,6 +422,7 @@ class RobotIndex:
         for li, b in enumerate(link_bodies):
             geom_link[model.geom_bodyid == b] = li
         return RobotIndex(
+            arm_joints=arm_j,
             arm_qpos=model.jnt_qposadr[arm_j].copy(),
             arm_dof=model.jnt_dofadr[arm_j].copy(),
             arm_act=np.array([aid(n) for n in arm.actuators]),

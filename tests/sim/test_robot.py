@@ -3,8 +3,9 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
+import torch
 
-from pipeline.sim.ik import ArmHandController, DiffIK, HandOnlyController
+from pipeline.sim.ik import ArmHandController, DiffIK, HandOnlyController, flange_jacobian
 from pipeline.sim.robot import (
     FINGERS,
     XARM7_HOME,
@@ -110,13 +111,50 @@ def test_ik_respects_joint_limits_for_unreachable_targets(robot):
     assert np.linalg.norm(err[:3]) > 1.0  # it reports that it did not get there
 
 
+def _reads(data, idx) -> dict[str, np.ndarray]:
+    """What the controller reads from the task's sensors, taken straight from MjData."""
+    return {
+        "flange_pos": data.site_xpos[idx.flange_site][None].copy(),
+        "flange_axes": data.site_xmat[idx.flange_site].reshape(3, 3).T[None].copy(),
+        "arm_q": data.qpos[idx.arm_qpos][None].copy(),
+        "arm_joint_pos": data.xanchor[idx.arm_joints][None].copy(),
+        "arm_joint_axis": data.xaxis[idx.arm_joints][None].copy(),
+    }
+
+
+def test_flange_jacobian_matches_mujoco(robot):
+    model, idx, _ = robot
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        data.qpos[idx.arm_qpos] = rng.uniform(idx.arm_range[:, 0], idx.arm_range[:, 1])
+        mujoco.mj_forward(model, data)
+        jp, jr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+        mujoco.mj_jacSite(model, data, jp, jr, idx.flange_site)
+        r = _reads(data, idx)
+        jac = flange_jacobian(r["flange_pos"], r["arm_joint_pos"], r["arm_joint_axis"])
+        assert np.allclose(jac[0], np.vstack([jp, jr])[:, idx.arm_dof], atol=1e-10)
+
+
+def test_simulated_jacobian_sensors_match_mujoco():
+    from pipeline.sim.batch import BatchedSim
+
+    sim = BatchedSim("retrieval", num_envs=2, seed=0, threads=1)
+    sim.reset()
+    sim.step(torch.rand(2, sim.task.action_dim) * 2 - 1)
+    reads = sim.task.sensors(sim.buf["sensors"], sim.controller.sensor_keys)
+    idx = sim.task.robot
+    for i, d in enumerate(sim.datas):
+        # Sensors hold the last forward pass (before its integration), like MjData's frames;
+        # qpos has moved on since, so arm_q is not compared here.
+        expect = _reads(d, idx)
+        for k in ("flange_pos", "flange_axes", "arm_joint_pos", "arm_joint_axis"):
+            assert np.allclose(reads[k][i], expect[k][0], atol=1e-9), k
+    sim.close()
+
+
 def _step(model, data, ctrl, action, substeps=20):
-    buf = {k: np.zeros((1, *shape)) for k, shape in ctrl.read_shapes().items()}
-    ctrl.read_copy(model, data, buf, 0)
-    idx = ctrl.index
-    buf["flange_pos"] = data.site_xpos[idx.flange_site][None].copy()
-    buf["flange_axes"] = data.site_xmat[idx.flange_site].reshape(3, 3).T[None].copy()
-    buf["arm_q"] = data.qpos[idx.arm_qpos][None].copy()
+    buf = _reads(data, ctrl.index)
     data.ctrl[:] = ctrl.compute(buf, action[None])[0]
     mujoco.mj_step(model, data, nstep=substeps)
 

@@ -237,7 +237,7 @@ def test_observations_after_auto_reset_match_a_full_recompute():
     for _ in range(2):
         res = sim.step(torch.rand(3, 2) * 2 - 1)
     assert res.truncated.tolist() == [False, True, False]
-    partial = {k: sim._obs[k].clone() for k in ("kp_dist", "g", "rot")}
+    partial = {k: sim._obs[k].clone() for k in ("kp_dist", "nearest", "rot")}
     sim._observe()
     for k, v in partial.items():
         assert torch.allclose(v, sim._obs[k], atol=1e-6), k

@@ -74,6 +74,12 @@ class HandArmTask(Task):
 
     def _resolve(self, model: mujoco.MjModel) -> None:
         self.robot = RobotIndex.build(model, self.arm_names, self.hand_names)
+        j = self.robot.arm_joints
+        if not (np.allclose(model.jnt_pos[j], 0.0) and np.allclose(model.jnt_axis[j], [0, 0, 1])):
+            raise ValueError(
+                f"{self.name}: the arm's joints must sit at their bodies' origins along z "
+                "(the flange Jacobian is read from the body frames)"
+            )
         self._ik_lock = threading.Lock()
         super()._resolve(model)
         self._start_q = self._solve_start(model)
@@ -135,6 +141,10 @@ class HandArmTask(Task):
             "tip_angvel": [("FRAMEANGVEL", *o) for o in tips],
             "flange_pos": [("FRAMEPOS", *flange)],
             "flange_axes": [(f"FRAME{a}AXIS", *flange) for a in "XYZ"],
+            # The arm joints' world anchors and axes (the flange Jacobian): each joint sits at
+            # its body's origin, along its z axis (checked in `_resolve`).
+            "arm_joint_pos": [("FRAMEPOS", "XBODY", b) for b in arm.links],
+            "arm_joint_axis": [("FRAMEZAXIS", "XBODY", b) for b in arm.links],
         }
 
     def extra_read_shapes(self) -> dict[str, tuple[int, ...]]:
