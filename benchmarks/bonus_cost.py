@@ -4,14 +4,14 @@ On `retrieval` at N = 64 (the issue's setting): per control step, the time of
 `BatchedSim.step`, and of the bonus as the runner computes it: `compute_rollout` once per
 16-step rollout (divided by 16), plus the hash training of `update()` once per rollout.
 For comparison, the same steps also go through the per-step `compute` of a second, identical
-bonus. All interleaved, so every figure sees the same machine load. As in the runner: the
-step with --threads torch threads, the bonus and its training with one.
+bonus. All interleaved, so every figure sees the same machine load. As in the runner, all of
+it runs with --threads torch threads.
 Target: bonus / step <= 0.15.
 """
 
 from __future__ import annotations
 
-import pipeline  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+import pipeline  # noqa: F401  (first: sets the OpenMP spin before torch loads it)
 import argparse
 import json
 import statistics
@@ -36,6 +36,7 @@ def main() -> None:
     args = ap.parse_args()
     results = {}
     rollout = 16
+    torch.set_num_threads(args.threads)
     for method in args.methods:
         sim = BatchedSim(args.task, num_envs=args.num_envs, seed=0, threads=args.threads)
         batched = make_bonus(method, explore_context(sim), seed=0)
@@ -48,11 +49,9 @@ def main() -> None:
             for _ in range(rollout):
                 a = torch.rand(args.num_envs, sim.task.action_dim, generator=gen) * 2 - 1
                 obs.append(res.privileged)
-                torch.set_num_threads(args.threads)
                 t0 = time.perf_counter()
                 res = sim.step(a)
                 t1 = time.perf_counter()
-                torch.set_num_threads(1)
                 done = res.terminated | res.truncated
                 ex = {key: res.explore[key] for key in EXPLORE_KEYS}
                 t2 = time.perf_counter()

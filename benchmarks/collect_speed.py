@@ -8,7 +8,7 @@ collection does not depend on the teacher's skill, only the yield does).
 
 from __future__ import annotations
 
-import pipeline  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+import pipeline  # noqa: F401  (first: sets the OpenMP spin before torch loads it)
 import argparse
 import json
 import shutil

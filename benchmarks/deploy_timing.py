@@ -15,7 +15,7 @@ free-running phase (which adds up to one 33 ms frame period of waiting): see `fl
 
 from __future__ import annotations
 
-import pipeline  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+import pipeline  # noqa: F401  (first: sets the OpenMP spin before torch loads it)
 import argparse
 import json
 import os

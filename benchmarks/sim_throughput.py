@@ -9,7 +9,7 @@ Targets on the 2-core machine: batched/raw >= 0.8, and 2 threads >= 1.7x one thr
 
 from __future__ import annotations
 
-import pipeline  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+import pipeline  # noqa: F401  (first: sets the OpenMP spin before torch loads it)
 import argparse
 import json
 import time

@@ -7,7 +7,7 @@ is not included (it is measured end to end by `pipeline distill`'s own samples/s
 
 from __future__ import annotations
 
-import pipeline  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+import pipeline  # noqa: F401  (first: sets the OpenMP spin before torch loads it)
 import argparse
 import json
 import time

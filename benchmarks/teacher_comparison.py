@@ -13,7 +13,7 @@ per run and the mean per method, and writes an overlay of the evaluation curves 
 
 from __future__ import annotations
 
-import pipeline  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+import pipeline  # noqa: F401  (first: sets the OpenMP spin before torch loads it)
 import argparse
 import json
 import statistics

@@ -311,7 +311,6 @@ class TeacherRun:
         less than T batches of N on a CPU.
         """
         ppo, w, gamma = self.ppo, self.cfg.bonus_weight, self.cfg.ppo.gamma
-        threads = max(1, self.cfg.threads)
         explores = []
         for _ in range(self.cfg.ppo.rollout_steps):
             action, logp, value, mu = ppo.act(obs)
@@ -330,12 +329,10 @@ class TeacherRun:
                 tally["ep_return"][done] = 0.0
             tally["steps"] += 1
             obs = res.privileged
-        torch.set_num_threads(1)  # the bonus's small tensors: one thread is faster
         buf = ppo.buffer  # the rollout's observations, actions (as sent: clamped) and dones
         bonus, terms = self.bonus.compute_rollout(
             explores, buf.dones.bool(), buf.obs, buf.actions.clamp(-1.0, 1.0)
         )
-        torch.set_num_threads(threads)
         buf.rewards += w * bonus
         if not torch.isfinite(buf.rewards).all():
             raise FloatingPointError(
@@ -393,13 +390,13 @@ class TeacherRun:
             while self.step < cfg.total_steps:
                 rec: dict[str, Any] = {}
                 t0 = time.perf_counter()
-                torch.set_num_threads(max(1, cfg.threads))  # the rollout sets 1 for the bonus
+                # The bonus and its hash training too: with OpenMP's short spin (see
+                # `pipeline/__init__.py`) two threads beat one (retrieval, N=64: bonus 1.5
+                # against 1.9 ms per step); without any spin they lost (2.7 ms).
+                torch.set_num_threads(max(1, cfg.threads))
                 obs = self.rollout(obs, tally)
                 t1 = time.perf_counter()
                 rec |= {f"ppo/{k}": v for k, v in self.ppo.update(obs).items()}
-                # The bonus's small networks train faster on one thread (hash training on
-                # retrieval: 0.6 against 1.3 ms per step with 2 threads).
-                torch.set_num_threads(1)
                 rec |= {f"bonus_update/{k}": v for k, v in self.bonus.update().items()}
                 t2 = time.perf_counter()
                 self.step += per_iter
