@@ -7,8 +7,10 @@ script runs the Retrieval comparison:
         --seeds 0 --total-steps 3000000
 Each run is a normal `pipeline teacher` run under --out (resumable); a finished run is
 read back instead of trained again, so two invocations with --threads 1 and different
---methods can share a 2-core machine and a third one prints the table. Prints one line
-per run and the mean per method, and writes an overlay of the evaluation curves as PNG.
+--methods can share a 2-core machine and a third one prints the table. With --report-only it
+trains nothing: unfinished runs (still training elsewhere, or killed) are listed and left out.
+Prints one line per run and the mean per method, and writes an overlay of the evaluation
+curves as PNG.
 """
 
 from __future__ import annotations
@@ -64,6 +66,11 @@ def main() -> None:
         help="ContactExplorer's running maxima: per episode (paper) or per (copy, cluster, "
         "finger) (authors' code); the same for single_state on a one-finger task",
     )
+    ap.add_argument(
+        "--report-only",
+        action="store_true",
+        help="only read finished runs; never train or resume one (safe while others train)",
+    )
     args = ap.parse_args()
     out = Path(args.out)
     rows = []
@@ -83,6 +90,9 @@ def main() -> None:
             summary_path = cfg.run_dir() / "summary.json"
             if summary_path.exists():
                 summary = json.loads(summary_path.read_text())
+            elif args.report_only:
+                print(f"{args.task} {method:<17} seed {seed}: unfinished, left out", flush=True)
+                continue
             else:
                 resume = (cfg.run_dir() / "last.safetensors").exists()
                 summary = TeacherRun(TeacherConfig(**{**vars(cfg), "resume": resume})).run()
@@ -101,14 +111,19 @@ def main() -> None:
                 f"  ({summary['steps']:,} steps, {summary['wall_s'] / 60:.1f} min){sides}",
                 flush=True,
             )
+    if not rows:
+        raise SystemExit("no finished run to report (nothing written)")
     print("mean over seeds:")
     for method in args.methods:
         mine = [r for r in rows if r["method"] == method]
+        if not mine:
+            continue
         best = statistics.mean(r["best_success"] for r in mine)
         final = statistics.mean(r["evals"][-1][1] for r in mine)
         wall = statistics.mean(r["wall_s"] for r in mine) / 60
         print(
-            f"  {method:<17} best {100 * best:5.1f}%  final {100 * final:5.1f}%  {wall:.1f} min/run"
+            f"  {method:<17} best {100 * best:5.1f}%  final {100 * final:5.1f}%  "
+            f"{wall:.1f} min/run  ({len(mine)} seeds)"
         )
 
     import matplotlib
