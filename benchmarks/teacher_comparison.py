@@ -8,7 +8,8 @@ script runs the Retrieval comparison:
 Each run is a normal `pipeline teacher` run under --out (resumable); a finished run is
 read back instead of trained again, so two invocations with --threads 1 and different
 --methods can share a 2-core machine and a third one prints the table. With --report-only it
-trains nothing: unfinished runs (still training elsewhere, or killed) are listed and left out.
+trains nothing: unfinished runs (still training elsewhere, or killed) are listed and left out,
+and the table and plot of such a partial report get a `_partial` suffix.
 Prints one line per run and the mean per method, and writes an overlay of the evaluation
 curves as PNG.
 """
@@ -140,10 +141,12 @@ def main() -> None:
     ax.set_title(f"{args.task}: {' vs '.join(args.methods)}")
     ax.legend()
     fig.tight_layout()
-    png = out / f"{args.task}_{'_vs_'.join(args.methods)}.png"
+    # A report with runs left out must not replace a complete one.
+    partial = "_partial" if len(rows) < len(args.seeds) * len(args.methods) else ""
+    png = out / f"{args.task}_{'_vs_'.join(args.methods)}{partial}.png"
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=100)
-    (out / f"{args.task}_summary.json").write_text(json.dumps(rows, indent=2))
+    (out / f"{args.task}_summary{partial}.json").write_text(json.dumps(rows, indent=2))
     print(f"wrote {png}")
 
 

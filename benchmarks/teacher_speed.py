@@ -34,7 +34,9 @@ def run_once(task: str, num_envs: int, steps: int, threads: int, extra_env: dict
         cmd += ["--num-envs", str(num_envs), "--total-steps", str(steps)]
         cmd += ["--threads", str(threads), "--eval-every", str(10 * steps)]
         cmd += ["--out", out, "--no-progress"]
-        subprocess.run(cmd, env=env, check=True, capture_output=True)
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        if proc.returncode:
+            raise SystemExit(f"{' '.join(cmd)} failed:\n{proc.stderr[-4000:]}")
         (metrics,) = Path(out).glob("*/*/seed0/metrics.jsonl")
         rows = [json.loads(line) for line in metrics.read_text().splitlines()]
     rows = [r for r in rows if "steps_per_s" in r][2:]  # after two warm-up iterations

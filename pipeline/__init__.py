@@ -10,7 +10,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # cores the simulation threads need (measured: 2-thread speed-up 1.1x spinning, 1.8x without),
 # but never spinning (OMP_WAIT_POLICY=PASSIVE) makes each op wait for a sleeping worker, so two
 # torch threads ran the bonus slower than one (2.7 against 1.9 ms per step). A short spin
-# keeps both: the bonus then takes 1.5 ms on two threads. Set before torch is imported;
+# keeps both: the bonus then takes 1.5 ms on two threads. GOMP_SPINCOUNT is GNU OpenMP's (the
+# libgomp that pip's torch wheels ship); other OpenMP runtimes ignore it and keep their own
+# default: set OMP_WAIT_POLICY there. Set before torch is imported;
 # `pipeline` is imported first by every entry point. A user's own OMP settings win.
 _OMP_KEYS = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")
 if "torch" in sys.modules and not any(k in os.environ for k in _OMP_KEYS):

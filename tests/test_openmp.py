@@ -31,6 +31,12 @@ def test_a_users_own_openmp_setting_wins(env):
     assert out == [env.get("GOMP_SPINCOUNT", "None"), env.get("OMP_WAIT_POLICY", "None")]
 
 
+FIRST_TORCH = "import warnings; warnings.simplefilter('always'); import torch, pipeline"
+
+
 def test_torch_imported_first_warns():
-    res = _probe({}, "import warnings; warnings.simplefilter('always'); import torch, pipeline")
-    assert "imported before pipeline" in res.stderr
+    assert "imported before pipeline" in _probe({}, FIRST_TORCH).stderr
+
+
+def test_no_warning_when_the_user_chose_a_setting():
+    assert "imported before pipeline" not in _probe({"GOMP_SPINCOUNT": "0"}, FIRST_TORCH).stderr

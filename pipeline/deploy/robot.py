@@ -157,11 +157,10 @@ class ActionConverter:
     """22-d actions -> 23 joint targets with the task's own `ArmHandController`.
 
     The controller reads the flange pose, the arm joints and their world anchors and axes (its
-    Jacobian); here they come from
-    forward kinematics of the measured joint positions on a scratch `MjData` (on the simulated
-    rig, from the same sensor readings the batched simulation feeds it, so the targets match
-    training to rounding). The controller's own state (the integrated commanded flange pose and
-    the hand targets) lives in it, as during training.
+    Jacobian); here they come from forward kinematics of the measured joint positions on a
+    scratch `MjData` (on the simulated rig, from the same sensor readings the batched
+    simulation feeds it, so the targets match training to rounding). The controller's own state
+    (the integrated commanded flange pose and the hand targets) lives in it, as during training.
     """
 
     def __init__(self, task: HandArmTask):

@@ -3,19 +3,17 @@
 Each copy has its own MjModel (so domain randomisation can differ per copy), MjData and
 controller. Physics and the per-copy reads (one `sensordata` copy) run in worker threads
 (`mj_step` releases the GIL); everything per step that is not MuJoCo (surface transforms,
-rewards) is batched torch, so it moves to a GPU unchanged. Keypoint-to-surface distances are one
-batched Open3D nearest-neighbour query (a KD-tree over the canonical surface points).
+rewards) is batched torch, so it moves to a GPU unchanged, except the keypoint-to-surface
+distances: one batched Open3D nearest-neighbour query (a KD-tree over the canonical surface
+points) on the CPU.
 """
 
 from __future__ import annotations
 
-import atexit
 import copy
-import weakref
 from collections.abc import Callable, Mapping
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
-from typing import ClassVar
 
 import mujoco
 import numpy as np
@@ -39,29 +37,21 @@ class SurfaceIndex:
     """Exact nearest canonical surface point of many query points: Open3D's KD-tree search.
 
     One query for all copies' keypoints costs a quarter of the dense (N*L, M) distance matrix
-    and gives the index as well (measured: 0.14 against 0.54 ms, 1.2 ms with the argmin).
+    and gives the index as well (measured: 0.14 against 0.54 ms, 1.2 ms with the argmin). CPU
+    float32 tensors in and out (the simulation's reads are on the CPU anyway). Open3D runs the
+    query on its own TBB worker pool, outside `BatchedSim`'s thread settings.
     """
-
-    _live: ClassVar[weakref.WeakSet[SurfaceIndex]] = weakref.WeakSet()
 
     def __init__(self, points: torch.Tensor):
         self._nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points.numpy()))
         self._nns.knn_index()
-        SurfaceIndex._live.add(self)
 
     def query(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(Q, 3) float32 points -> (Q,) nearest indices (long) and squared distances."""
         idx, d2 = self._nns.knn_search(o3d.core.Tensor.from_numpy(q.contiguous().numpy()), 1)
-        # Copies, so that no Open3D buffer outlives this call inside a kept torch tensor.
+        # Copies: an Open3D buffer kept alive inside a torch tensor shows up as a leak report
+        # on stderr when the process exits.
         return torch.tensor(idx.numpy()[:, 0], dtype=torch.long), torch.tensor(d2.numpy()[:, 0])
-
-    @staticmethod
-    @atexit.register
-    def _release_all() -> None:
-        # Open3D reports every tensor still alive when the process exits as a leak (a warning
-        # block on stderr); drop the KD-trees first.
-        for s in list(SurfaceIndex._live):
-            s._nns = None
 
 
 @dataclass
@@ -162,7 +152,7 @@ class BatchedSim:
 
     # ----- threads --------------------------------------------------------------------------
     def _map(self, fn: Callable[[int], None], ids: np.ndarray | None = None) -> None:
-        """Run fn(i) for every copy id on the worker threads.
+        """Run fn(i) for every copy id on the worker threads (the calling thread is one).
 
         Workers pull the next id from one shared iterator (its `next` is atomic under the GIL),
         so a thread whose copies are cheap (no contacts) takes more of them: static chunks
@@ -184,8 +174,9 @@ class BatchedSim:
         try:
             run()
         finally:  # never return (or raise) while a worker still steps a copy
-            for f in futures:
-                f.result()
+            wait(futures)
+        for f in futures:
+            f.result()  # re-raise a worker's exception
 
     def close(self) -> None:
         """Stop the worker threads."""

@@ -55,7 +55,7 @@ class TeacherConfig:
     seed: int = 0
     total_steps: int = 2_000_000  # environment steps summed over all copies
     num_envs: int = 64  # simulated copies stepped together
-    threads: int = 2  # physics worker threads
+    threads: int = 2  # physics worker threads, and torch's threads
     out: Path = Path("data/teachers")
     resume: bool = False  # continue the run in the output folder from its last checkpoint
     eval_every: int = 0  # environment steps between deterministic evaluations; 0: 1/20 of total
@@ -367,6 +367,10 @@ class TeacherRun:
         tally |= {"bonus": 0.0, "terms": {}, "steps": 0}
         self._t_start = time.perf_counter()
         last_ckpt, sr = time.perf_counter(), float("nan")
+        # Torch threads for everything (policy, PPO, the bonus and its hash training): with
+        # OpenMP's short spin (see `pipeline/__init__.py`) two threads beat one (retrieval,
+        # N=64: bonus 1.5 against 1.9 ms per step); without any spin they lost (2.7 ms).
+        torch.set_num_threads(max(1, cfg.threads))
 
         def maybe_evaluate(rec: dict) -> None:
             nonlocal next_eval
@@ -390,10 +394,6 @@ class TeacherRun:
             while self.step < cfg.total_steps:
                 rec: dict[str, Any] = {}
                 t0 = time.perf_counter()
-                # The bonus and its hash training too: with OpenMP's short spin (see
-                # `pipeline/__init__.py`) two threads beat one (retrieval, N=64: bonus 1.5
-                # against 1.9 ms per step); without any spin they lost (2.7 ms).
-                torch.set_num_threads(max(1, cfg.threads))
                 obs = self.rollout(obs, tally)
                 t1 = time.perf_counter()
                 rec |= {f"ppo/{k}": v for k, v in self.ppo.update(obs).items()}

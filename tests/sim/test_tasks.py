@@ -228,10 +228,12 @@ def test_sensor_reads_agree_with_mjdata():
     assert np.allclose(r["tip_pos"][1], d.xpos[task.robot.fingertip_bodies], atol=1e-5)
 
 
-def test_observations_after_auto_reset_match_a_full_recompute():
+@pytest.mark.parametrize("threads,dr", [(1, False), (3, True)])
+def test_observations_after_auto_reset_match_a_full_recompute(threads, dr):
     from pipeline.sim.tasks.box_push import BoxPush, BoxPushConfig
 
-    sim = BatchedSim(BoxPush(BoxPushConfig(episode_steps=3)), num_envs=3, seed=0, threads=1)
+    task = BoxPush(BoxPushConfig(episode_steps=3))
+    sim = BatchedSim(task, num_envs=3, seed=0, threads=threads, domain_randomization=dr)
     sim.reset()
     sim.steps[1] = 1  # copy 1 finishes one step before the others
     for _ in range(2):
@@ -360,3 +362,43 @@ def test_sensors_computed_once_per_control_step_change_nothing():
         assert np.array_equal(ref.sensordata, d.sensordata)
     assert m.opt.disableflags == sim.task.model.opt.disableflags  # restored after the step
     sim.close()
+
+
+def test_a_failing_copy_raises_only_after_every_worker_is_done():
+    import threading
+    import time
+
+    sim = BatchedSim("box_push", num_envs=8, seed=0, threads=3)
+    running, lock = [0], threading.Lock()
+    failed = threading.Event()
+
+    def fn(i: int) -> None:
+        with lock:
+            running[0] += 1
+        try:
+            # The first copy a pool worker takes fails; the others keep stepping a while. Which
+            # of the two workers fails varies, so repeat: waiting on the futures in order would
+            # raise early whenever the first one failed.
+            if threading.current_thread() is not threading.main_thread() and not failed.is_set():
+                failed.set()
+                raise RuntimeError(f"copy {i} failed")
+            time.sleep(0.02)
+        finally:
+            with lock:
+                running[0] -= 1
+
+    try:
+        for _ in range(10):
+            failed.clear()
+            with pytest.raises(RuntimeError, match="failed"):
+                sim._map(fn)
+            assert running[0] == 0  # no worker still touching a copy
+    finally:
+        sim.close()
+
+
+def test_arm_joints_must_match_the_link_frames_the_jacobian_reads():
+    task = make_task("retrieval")
+    task.arm_names.links.reverse()
+    with pytest.raises(ValueError, match=r"ArmNames\.links"):
+        task._resolve(task.model)

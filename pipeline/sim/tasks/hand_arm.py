@@ -75,10 +75,15 @@ class HandArmTask(Task):
     def _resolve(self, model: mujoco.MjModel) -> None:
         self.robot = RobotIndex.build(model, self.arm_names, self.hand_names)
         j = self.robot.arm_joints
-        if not (np.allclose(model.jnt_pos[j], 0.0) and np.allclose(model.jnt_axis[j], [0, 0, 1])):
+        links = [model.body(b).id for b in self.arm_names.links]
+        if not (
+            list(model.jnt_bodyid[j]) == links
+            and np.allclose(model.jnt_pos[j], 0.0)
+            and np.allclose(model.jnt_axis[j], [0, 0, 1])
+        ):
             raise ValueError(
-                f"{self.name}: the arm's joints must sit at their bodies' origins along z "
-                "(the flange Jacobian is read from the body frames)"
+                f"{self.name}: each arm joint must sit at the origin of its body in "
+                "ArmNames.links, along its z axis (the flange Jacobian is read from those frames)"
             )
         self._ik_lock = threading.Lock()
         super()._resolve(model)
