@@ -36,9 +36,10 @@ _HEALTH_WARNINGS = (
 class SurfaceIndex:
     """Exact nearest canonical surface point of many query points: Open3D's KD-tree search.
 
-    One query for all copies' keypoints costs a quarter of the dense (N*L, M) distance matrix
-    and gives the index as well (measured: 0.14 against 0.54 ms, 1.2 ms with the argmin). CPU
-    float32 tensors in and out (the simulation's reads are on the CPU anyway). Open3D runs the
+    One query for all copies' keypoints beats the dense (N*L, M) distance matrix and gives the
+    index as well (measured in the step at N=64: 0.25-0.28 against 0.40 ms on Box Push,
+    0.45-0.48 against 0.71 ms on retrieval, before the dense argmin). CPU float32 tensors in
+    and out (the simulation's reads are on the CPU anyway). Open3D runs the
     query on its own TBB worker pool, outside `BatchedSim`'s thread settings.
     """
 
