@@ -23,14 +23,12 @@ import torch
 from pipeline.sim.tasks import Task, make_task
 from pipeline.sim.tasks.base import RewardState, reward_terms, weighted_reward
 
-_BADQPOS = int(mujoco.mjtWarning.mjWARN_BADQPOS)
-_BADQVEL = int(mujoco.mjtWarning.mjWARN_BADQVEL)
-_BADQACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
 _HEALTH_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQPOS,
     mujoco.mjtWarning.mjWARN_BADQVEL,
     mujoco.mjtWarning.mjWARN_BADQACC,
 )
+_HEALTH_IDX = np.array([int(w) for w in _HEALTH_WARNINGS])
 
 
 class SurfaceIndex:
@@ -130,11 +128,23 @@ class BatchedSim:
         base = self.task.model
         self.models = [copy.deepcopy(base) for _ in range(n)]
         self.datas = [mujoco.MjData(m) for m in self.models]
+        # Per-copy views into MuJoCo's memory, made once: the step's per-copy Python (run with
+        # the GIL held, so it serialises the worker threads) is then the control write and the
+        # two `mj_step` calls, and the reads are batched copies out of these views.
+        self._opts = [m.opt for m in self.models]
+        self._ctrl_views = [d.ctrl for d in self.datas]
+        self._sensordata = [d.sensordata for d in self.datas]
+        self._qacc_views = [d.qacc for d in self.datas]
+        self._warnings = [d.warning.number for d in self.datas]
         self.controller = self.task.make_controller(base, n)
         self.rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(n)]
         self.layout = self.task.read_layout()
-        self.layout.shapes.update(self.controller.read_shapes())
-        self.buf = self.layout.alloc(n)
+        self.buf, self._step_block = self.layout.alloc(n)
+        spans = self.layout.spans()
+        self._spans = [(k, a, b, self.layout.shapes[k]) for k, (a, b) in spans.items()]
+        self._pose_span = self.task.sensor_span(("obj_pos", "obj_quat"))
+        self._vel_span = self.task.sensor_span(("obj_linvel", "obj_angvel"))
+        self._static_t: dict[str, torch.Tensor] | None = None  # torch static reads, per reset
         self._ctrl = np.zeros((n, base.nu))
         self.goal = np.zeros((n, 7))
         self.size_scale = np.ones(n)
@@ -201,28 +211,35 @@ class BatchedSim:
         for w in _HEALTH_WARNINGS:
             d.warning[w].number = 0
         self.task.read_static(m, d, self.buf, i)
+        self._static_t = None  # rebuilt from the buffers on the next `_reads`
         self._read(i)
 
     def _read(self, i: int) -> None:
-        m, d = self.models[i], self.datas[i]
-        self.task.read_copy(m, d, self.buf, i)
-        self.controller.read_copy(m, d, self.buf, i)
+        """Copy i's sensordata into its row (a step gathers all rows at once: `_gather`)."""
+        self.buf["sensors"][i] = self._sensordata[i]
 
     def _step_copy(self, i: int) -> None:
         # Only slices and C calls here: this runs with the GIL held except inside mj_step.
         m, d = self.models[i], self.datas[i]
-        d.ctrl[:] = self._ctrl[i]
+        self._ctrl_views[i][:] = self._ctrl[i]
         if self._substeps > 1:
-            m.opt.disableflags = self._flags_no_sensors
+            opt = self._opts[i]
+            opt.disableflags = self._flags_no_sensors
             mujoco.mj_step(m, d, nstep=self._substeps - 1)
-            m.opt.disableflags = self._flags
+            opt.disableflags = self._flags
         mujoco.mj_step(m, d)
-        w = d.warning.number  # MuJoCo flags (and resets) NaN/huge qpos, qvel, qacc itself
-        # `not (x <= limit)` is also true for NaN.
-        if w[_BADQPOS] or w[_BADQVEL] or w[_BADQACC] or not np.abs(d.qacc).max() <= self._qacc:
-            self._unstable[i] = True
-        else:
-            self._read(i)
+
+    def _gather(self) -> None:
+        """After a step of every copy: their sensordata into the batch buffer, and health.
+
+        A copy is unstable when MuJoCo flagged (and reset) a NaN or huge qpos, qvel or qacc
+        during the step, or its accelerations exceed `max_qacc`; `not (x <= limit)` is also
+        true for NaN.
+        """
+        np.stack(self._sensordata, out=self.buf["sensors"])
+        warned = np.stack(self._warnings)[:, _HEALTH_IDX].any(axis=1)
+        qacc = np.abs(np.stack(self._qacc_views)).max(axis=1)
+        self._unstable = warned | ~(qacc <= self._qacc)
 
     # ----- batch ----------------------------------------------------------------------------
     def reset(self) -> StepResult:
@@ -239,12 +256,28 @@ class BatchedSim:
         return self._result(z, {}, f, f, f, {"unstable_resets": 0})
 
     def _reads(self) -> dict[str, torch.Tensor]:
-        r = {k: torch.from_numpy(v).float() for k, v in self.buf.items() if k != "sensors"}
-        r.update(self.task.sensors(torch.from_numpy(self.buf["sensors"]).float()))
-        r["goal_pose"] = torch.from_numpy(self.goal).float()
-        r["obj_pose"] = torch.cat([r["obj_pos"], r["obj_quat"]], dim=1)
-        r["obj_vel"] = torch.cat([r["obj_linvel"], r["obj_angvel"]], dim=1)
-        r["obstacles"] = torch.cat([r["obstacle_pos"], r["obstacle_size"], r["obstacle_mat"]], 2)
+        """The batch reads as float32 torch: fresh copies, so later steps never alter them.
+
+        Per-step reads: one conversion of the whole block, then views into it. Reads that change
+        only at a reset (obstacles, goals, sizes) are converted once per reset.
+        """
+        n = self.num_envs
+        block = torch.from_numpy(self._step_block).float()
+        r = {k: block[:, a:b].reshape(n, *s) for k, a, b, s in self._spans}
+        sens = r.pop("sensors")
+        r.update(self.task.sensors(sens))
+        if self._static_t is None:
+            st = {k: torch.from_numpy(self.buf[k]).float() for k in self.layout.static}
+            st["goal_pose"] = torch.from_numpy(self.goal).float()
+            st["obstacles"] = torch.cat(
+                [st["obstacle_pos"], st["obstacle_size"], st["obstacle_mat"]], 2
+            )
+            st["scale"] = torch.from_numpy(self.size_scale).float()[:, None, None]
+            self._static_t = st
+        r.update(self._static_t)
+        ps, vs = self._pose_span, self._vel_span
+        r["obj_pose"] = sens[:, ps] if ps else torch.cat([r["obj_pos"], r["obj_quat"]], dim=1)
+        r["obj_vel"] = sens[:, vs] if vs else torch.cat([r["obj_linvel"], r["obj_angvel"]], 1)
         return r
 
     def _observe(self, ids: torch.Tensor | None = None) -> None:
@@ -255,8 +288,7 @@ class BatchedSim:
         `ids` (the copies just reset) only their rows are recomputed.
         """
         r = self._reads()
-        pose = r["obj_pose"]
-        scale = torch.from_numpy(self.size_scale).float()[:, None, None]
+        pose, scale = r["obj_pose"], r["scale"]
         if ids is None:
             rot = r["obj_axes"].transpose(1, 2)  # (N, 3, 3): columns are the object's axes
             nearest, dist = self._distances(r["kp_pos"], pose, rot, scale)
@@ -271,10 +303,13 @@ class BatchedSim:
 
     def _distances(self, kp, pose, rot, scale) -> tuple[torch.Tensor, torch.Tensor]:
         """(n, L) index of each keypoint's nearest surface point and the distance to it."""
-        kp_obj = torch.bmm(kp - pose[:, None, :3], rot) / scale  # rot's columns: object axes
+        kp_obj = torch.bmm(kp - pose[:, None, :3], rot)  # rot's columns: the object's axes
+        if self.dr:  # sizes are randomised: canonical points times the copy's scale
+            kp_obj = kp_obj / scale
         n, L = kp_obj.shape[:2]
         nearest, d2 = self._surface_index.query(kp_obj.reshape(n * L, 3))
-        return nearest.view(n, L), d2.view(n, L).clamp(min=0.0).sqrt() * scale[:, :, 0]
+        dist = d2.view(n, L).clamp(min=0.0).sqrt()
+        return nearest.view(n, L), dist * scale[:, :, 0] if self.dr else dist
 
     @property
     def explore(self) -> LazyGroup:
@@ -351,15 +386,16 @@ class BatchedSim:
                 f"action shape {tuple(a.shape)} != ({self.num_envs}, {self.task.action_dim})"
             )
         a = torch.nan_to_num(a, nan=0.0).clamp(-1.0, 1.0)
-        self._unstable[:] = False
         # Phase: actuator targets for every copy at once (IK included), from the last reads.
         reads = self.task.sensors(self.buf["sensors"], self.controller.sensor_keys) | self.buf
         self._ctrl = self.controller.compute(reads, a.double().numpy())
         # Phase: physics and per-copy reads, in the worker threads.
         self._map(self._step_copy)
+        self._gather()
         self.task.contact_reads(self.buf)
         unstable = torch.from_numpy(self._unstable.copy())
-        if unstable.any():
+        n_unstable = int(self._unstable.sum())
+        if n_unstable:
             # Their reads are stale or garbage: reset now so the rewards below see sane values.
             bad = np.flatnonzero(self._unstable)
             self._map(self._reset_copy, bad)
@@ -382,12 +418,16 @@ class BatchedSim:
         )
         terms["gate"] = gate.float()
         reward = weighted_reward(terms, self.cfg)
-        reward = torch.where(unstable, torch.zeros_like(reward), reward)
-        success = success & ~unstable
-        terminated = (success | self.task.failed(r)) & ~unstable
-        truncated = ((self.steps >= self.cfg.episode_steps) | unstable) & ~terminated
+        terminated = success | self.task.failed(r)
+        truncated = self.steps >= self.cfg.episode_steps
+        if n_unstable:
+            reward = torch.where(unstable, torch.zeros_like(reward), reward)
+            success = success & ~unstable
+            terminated = terminated & ~unstable
+            truncated = truncated | unstable
+        truncated = truncated & ~terminated
         done = terminated | truncated
-        info = {"unstable_resets": int(unstable.sum()), "episode_length": self.steps.clone()}
+        info = {"unstable_resets": n_unstable, "episode_length": self.steps.clone()}
         explore = self.explore  # snapshot before the resets below
         # Phase: auto-reset of finished copies (fresh observations for their next episode).
         if done.any():

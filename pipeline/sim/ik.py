@@ -192,13 +192,6 @@ class ArmHandController:
         self.target_pos = np.zeros((n, 3))
         self.target_mat = np.tile(np.eye(3), (n, 1, 1))
 
-    def read_shapes(self) -> dict[str, tuple[int, ...]]:
-        """Per-copy reads the controller needs beyond the task's sensors: none."""
-        return {}
-
-    def read_copy(self, model: mujoco.MjModel, data: mujoco.MjData, buf: dict, i: int) -> None:
-        """Nothing to read per copy: the sensors hold it all."""
-
     def reset_copy(self, i: int, data: mujoco.MjData) -> None:
         """Anchor copy i's commanded pose and targets at its current state."""
         s = self.index.flange_site
@@ -250,12 +243,6 @@ class HandOnlyController:
     def __init__(self, model: mujoco.MjModel, index: RobotIndex, n: int):
         self.index = index
         self.ctrl = np.zeros((n, model.nu))
-
-    def read_shapes(self) -> dict[str, tuple[int, ...]]:
-        return {}
-
-    def read_copy(self, model, data, buf, i) -> None:
-        """Nothing to read: targets are absolute."""
 
     def reset_copy(self, i: int, data: mujoco.MjData) -> None:
         """Keep the arm's targets as they are after the reset."""

@@ -1,8 +1,9 @@
 """What every task shares: the config, the per-copy MuJoCo reads, and the paper's reward template.
 
 A task is split along the line between MuJoCo and torch:
-- per copy, in a worker thread (numpy on one MjData): `reset_copy`, `read_copy` (a copy of the
-  sensordata: MuJoCo's sensors, contact sensors included, do the reading in C);
+- per copy, in a worker thread (numpy on one MjData): `reset_copy`; a step's only per-copy read
+  is the sensordata, which `BatchedSim` copies out for all copies at once (MuJoCo's sensors,
+  contact sensors included, do the reading in C: a task that needs more adds sensors);
 - for the whole batch, in numpy: `contact_reads` (keypoint forces, contact and tactile bits);
 - for the whole batch, in torch: the observation groups, the reward terms and success.
 
@@ -114,17 +115,40 @@ class TaskConfig:
 
 @dataclass
 class ReadLayout:
-    """Shapes of the per-copy numpy reads; the batch allocates (N, *shape) buffers from it."""
+    """Shapes of the per-copy numpy reads; the batch allocates (N, *shape) buffers from it.
+
+    `static` names the reads that change only at a reset (`Task.read_static`); the others are
+    rewritten every step and share one (N, D) float64 block, so that the step turns them into
+    torch with one conversion (each buffer is a view into the block).
+    """
 
     shapes: dict[str, tuple[int, ...]]
-    dtypes: dict[str, np.dtype] = field(default_factory=dict)
+    static: tuple[str, ...] = ()
 
-    def alloc(self, n: int) -> dict[str, np.ndarray]:
-        """Zeroed buffers for n copies."""
-        return {
-            k: np.zeros((n, *s), dtype=self.dtypes.get(k, np.float64))
-            for k, s in self.shapes.items()
-        }
+    def spans(self) -> dict[str, tuple[int, int]]:
+        """Per-step key -> its columns [start, stop) in the block."""
+        out, col = {}, 0
+        for k, s in self.shapes.items():
+            if k not in self.static:
+                width = int(np.prod(s))
+                out[k] = (col, col + width)
+                col += width
+        return out
+
+    def alloc(self, n: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """Zeroed buffers for n copies, and the (n, D) block behind the per-step ones."""
+        spans = self.spans()
+        width = max((b for _, b in spans.values()), default=0)
+        block = np.zeros((n, width))
+        buf = {}
+        for k, s in self.shapes.items():
+            if k in spans:
+                a, b = spans[k]
+                buf[k] = block[:, a:b].reshape(n, *s)  # a view: splits the column axis only
+                assert np.shares_memory(buf[k], block)
+            else:
+                buf[k] = np.zeros((n, *s))
+        return buf, block
 
 
 def quat_to_mat(q: torch.Tensor) -> torch.Tensor:
@@ -228,6 +252,16 @@ class Task(ABC):
                 shape = (len(ids), dim)
             self.sensor_index[key] = (idx, shape)
 
+    def sensor_span(self, keys: tuple[str, ...]) -> slice | None:
+        """The sensordata columns of these sensor keys, if they are one contiguous run."""
+        cols = []
+        for k in keys:
+            idx, _ = self.sensor_index[k]
+            cols.extend(range(self.num_sensordata)[idx] if isinstance(idx, slice) else idx)
+        if cols and list(cols) == list(range(cols[0], cols[0] + len(cols))):
+            return slice(int(cols[0]), int(cols[0]) + len(cols))
+        return None
+
     def sensors(self, data, keys=None) -> dict:
         """Split (N, nsensordata) readings (numpy or torch) into named (N, ...) arrays."""
         n = data.shape[0]
@@ -297,11 +331,11 @@ class Task(ABC):
 
     @abstractmethod
     def make_controller(self, model: mujoco.MjModel, n: int):
-        """A batched controller for n copies: `read_shapes`, `read_copy(model, data, buf, i)`,
+        """A batched controller for n copies: `sensor_keys` (the sensors `compute` reads),
         `reset_copy(i, data)` and `compute(buf, actions (N, A)) -> ctrl (N, nu)`."""
 
     def read_layout(self) -> ReadLayout:
-        """Shapes of everything `read_copy` writes."""
+        """Shapes of the batch read buffers: the sensordata and what `contact_reads` fills."""
         L, G = self.num_keypoints, len(self.contact_groups)
         B = len(self.obstacle_geom_ids)
         shapes = {
@@ -313,15 +347,15 @@ class Task(ABC):
             "obstacle_size": (B, 3),
         }
         shapes.update(self.extra_read_shapes())
-        return ReadLayout(shapes)
+        return ReadLayout(shapes, static=self.static_reads())
+
+    def static_reads(self) -> tuple[str, ...]:
+        """The reads `read_static` writes (they change only at a reset)."""
+        return ("obstacle_pos", "obstacle_mat", "obstacle_size")
 
     def extra_read_shapes(self) -> dict[str, tuple[int, ...]]:
         """Task-specific reads (robot joints, fingertips, ...)."""
         return {}
-
-    def read_copy(self, model: mujoco.MjModel, data: mujoco.MjData, buf: dict, i: int) -> None:
-        """Read copy i's state into row i of the batch buffers (the GIL is held: keep it lean)."""
-        buf["sensors"][i] = data.sensordata
 
     def read_static(self, model: mujoco.MjModel, data: mujoco.MjData, buf: dict, i: int) -> None:
         """Reads that change only at a reset: obstacle boxes (the clutter is placed at reset)."""
@@ -450,7 +484,7 @@ class Task(ABC):
     def contact_reads(self, buf: dict, rows: np.ndarray | None = None) -> None:
         """Fill `kp_force` (N, L), `target_contact` (N, G) and `tactile` from the sensor rows.
 
-        Batched numpy over the copies in `rows` (all by default), after their `read_copy`.
+        Batched numpy over the copies in `rows` (all by default), from their sensordata rows.
         """
         sel = slice(None) if rows is None else rows
         sens = buf["sensors"][sel]

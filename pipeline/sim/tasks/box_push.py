@@ -66,12 +66,6 @@ class BallController:
         self.ctrl = np.zeros((n, nu))
         self.act, self.scale, self.limit = act, scale, limit
 
-    def read_shapes(self) -> dict[str, tuple[int, ...]]:
-        return {}
-
-    def read_copy(self, model, data, buf, i) -> None:
-        """Nothing beyond the task's reads (`ball_q`)."""
-
     def reset_copy(self, i: int, data: mujoco.MjData) -> None:
         """Start from the copy's targets after its reset."""
         self.ctrl[i] = data.ctrl

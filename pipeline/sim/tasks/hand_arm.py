@@ -158,6 +158,9 @@ class HandArmTask(Task):
             "non_target": (self.num_non_targets, 3),
         }
 
+    def static_reads(self) -> tuple[str, ...]:
+        return (*super().static_reads(), "non_target")
+
     def read_static(self, model, data, buf, i) -> None:
         super().read_static(model, data, buf, i)
         self.read_non_targets(model, data, buf, i)
