@@ -137,6 +137,21 @@ def test_injected_nan_resets_one_copy_only():
     assert res.info["unstable_resets"] == 0
 
 
+def test_huge_but_finite_accelerations_reset_that_copy_only():
+    sim = BatchedSim("box_push", num_envs=3, seed=0, threads=2)
+    sim.reset()
+    zero = torch.zeros(3, 2)
+    sim.step(zero)
+    # 1e9 N on the 10 kg box: finite (MuJoCo does not flag it) but far beyond max_qacc.
+    sim.datas[2].xfrc_applied[sim.task.target_body, 0] = 1e9
+    res = sim.step(zero)
+    assert res.info["unstable_resets"] == 1
+    assert res.truncated.tolist() == [False, False, True]
+    assert float(res.reward[2]) == 0.0 and torch.isfinite(res.privileged).all()
+    assert not sim.datas[2].xfrc_applied.any()  # the reset cleared the push
+    assert sim.step(zero).info["unstable_resets"] == 0
+
+
 def test_action_shape_is_checked():
     sim = BatchedSim("box_push", num_envs=2, seed=0, threads=1)
     sim.reset()
