@@ -28,7 +28,8 @@ _HEALTH_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQVEL,
     mujoco.mjtWarning.mjWARN_BADQACC,
 )
-_HEALTH_IDX = np.array([int(w) for w in _HEALTH_WARNINGS])
+_BADQPOS, _BADQVEL, _BADQACC = (int(w) for w in _HEALTH_WARNINGS)
+_norm = mujoco.mju_norm  # the L2 norm, in C
 
 
 class SurfaceIndex:
@@ -119,7 +120,7 @@ class BatchedSim:
         self.torch_threads = torch_threads
         self._pool = ThreadPoolExecutor(self.threads - 1) if self.threads > 1 else None
         self._all_ids = list(range(n))
-        self._qacc = self.cfg.max_qacc
+        self._max_qacc = self.cfg.max_qacc
         self._substeps = self.cfg.substeps
         # Sensors (every per-step read) are computed on the last physics step of a control
         # step only: the earlier ones would be overwritten unread (10-14% of a physics step).
@@ -128,18 +129,18 @@ class BatchedSim:
         base = self.task.model
         self.models = [copy.deepcopy(base) for _ in range(n)]
         self.datas = [mujoco.MjData(m) for m in self.models]
-        # Per-copy views into MuJoCo's memory, made once: the step's per-copy Python (run with
-        # the GIL held, so it serialises the worker threads) is then the control write and the
-        # two `mj_step` calls, and the reads are batched copies out of these views.
+        # Per-copy views into MuJoCo's memory, made once: the step's per-copy Python runs with
+        # the GIL held (it serialises the worker threads), so it is kept to slices and C calls.
         self._opts = [m.opt for m in self.models]
         self._ctrl_views = [d.ctrl for d in self.datas]
         self._sensordata = [d.sensordata for d in self.datas]
-        self._qacc_views = [d.qacc for d in self.datas]
+        self._qacc = [d.qacc for d in self.datas]
         self._warnings = [d.warning.number for d in self.datas]
         self.controller = self.task.make_controller(base, n)
         self.rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(n)]
         self.layout = self.task.read_layout()
         self.buf, self._step_block = self.layout.alloc(n)
+        self._sens_rows = list(self.buf["sensors"])  # row views
         spans = self.layout.spans()
         self._spans = [(k, a, b, self.layout.shapes[k]) for k, (a, b) in spans.items()]
         self._pose_span = self.task.sensor_span(("obj_pos", "obj_quat"))
@@ -215,11 +216,13 @@ class BatchedSim:
         self._read(i)
 
     def _read(self, i: int) -> None:
-        """Copy i's sensordata into its row (a step gathers all rows at once: `_gather`)."""
-        self.buf["sensors"][i] = self._sensordata[i]
+        """Copy i's sensordata into its row of the batch buffer."""
+        self._sens_rows[i][:] = self._sensordata[i]
 
     def _step_copy(self, i: int) -> None:
-        # Only slices and C calls here: this runs with the GIL held except inside mj_step.
+        # Only slices and C calls here: this runs with the GIL held except inside mj_step. The
+        # reads happen here, while the copy's data is still in this core's cache (gathered
+        # after the map, the 64 copies' reads cost several times more in cache misses).
         m, d = self.models[i], self.datas[i]
         self._ctrl_views[i][:] = self._ctrl[i]
         if self._substeps > 1:
@@ -228,18 +231,12 @@ class BatchedSim:
             mujoco.mj_step(m, d, nstep=self._substeps - 1)
             opt.disableflags = self._flags
         mujoco.mj_step(m, d)
-
-    def _gather(self) -> None:
-        """After a step of every copy: their sensordata into the batch buffer, and health.
-
-        A copy is unstable when MuJoCo flagged (and reset) a NaN or huge qpos, qvel or qacc
-        during the step, or its accelerations exceed `max_qacc`; `not (x <= limit)` is also
-        true for NaN.
-        """
-        np.stack(self._sensordata, out=self.buf["sensors"])
-        warned = np.stack(self._warnings)[:, _HEALTH_IDX].any(axis=1)
-        qacc = np.abs(np.stack(self._qacc_views)).max(axis=1)
-        self._unstable = warned | ~(qacc <= self._qacc)
+        w = self._warnings[i]  # MuJoCo flags (and resets) NaN/huge qpos, qvel, qacc itself
+        # `not (x <= limit)` is also true for NaN.
+        if w[_BADQPOS] or w[_BADQVEL] or w[_BADQACC] or not _norm(self._qacc[i]) <= self._max_qacc:
+            self._unstable[i] = True
+        else:
+            self._sens_rows[i][:] = self._sensordata[i]
 
     # ----- batch ----------------------------------------------------------------------------
     def reset(self) -> StepResult:
@@ -390,8 +387,8 @@ class BatchedSim:
         reads = self.task.sensors(self.buf["sensors"], self.controller.sensor_keys) | self.buf
         self._ctrl = self.controller.compute(reads, a.double().numpy())
         # Phase: physics and per-copy reads, in the worker threads.
+        self._unstable[:] = False
         self._map(self._step_copy)
-        self._gather()
         self.task.contact_reads(self.buf)
         unstable = torch.from_numpy(self._unstable.copy())
         n_unstable = int(self._unstable.sum())

@@ -93,7 +93,8 @@ class TaskConfig:
     surface_points: int = 1024
     surface_regions: int = 32
     region_normal_weight: float = 0.5
-    # Physics health: a copy beyond these limits is reset and counted.
+    # Physics health: a copy whose joint accelerations (norm of qacc) exceed this is reset and
+    # counted, as is one where MuJoCo flagged (and reset) a NaN or huge qpos, qvel or qacc.
     max_qacc: float = 1e6
     dr: DomainRandomization = field(default_factory=DomainRandomization)
 
