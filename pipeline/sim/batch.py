@@ -390,9 +390,9 @@ class BatchedSim:
         self._unstable[:] = False
         self._map(self._step_copy)
         self.task.contact_reads(self.buf)
-        unstable = torch.from_numpy(self._unstable.copy())
         n_unstable = int(self._unstable.sum())
         if n_unstable:
+            unstable = torch.from_numpy(self._unstable.copy())
             # Their reads are stale or garbage: reset now so the rewards below see sane values.
             bad = np.flatnonzero(self._unstable)
             self._map(self._reset_copy, bad)

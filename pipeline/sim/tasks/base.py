@@ -490,16 +490,18 @@ class Task(ABC):
         sel = slice(None) if rows is None else rows
         sens = buf["sensors"][sel]
         n = sens.shape[0]
-        f = np.sqrt((sens[:, self._kpf_idx] ** 2).sum(-1))  # (n, B, S) slot force magnitudes
-        kp_force = f[:, self._kpf_single].sum(-1) @ self._kpf_single_to_kp  # (n, L)
+        fv = sens[:, self._kpf_idx]  # (n, B, S, 3) slot force vectors
+        f = np.sqrt(np.einsum("nbsk,nbsk->nbs", fv, fv))  # (n, B, S) slot force magnitudes
+        if len(self._kpf_single):
+            kp_force = f[:, self._kpf_single].sum(-1) @ self._kpf_single_to_kp  # (n, L)
+        else:
+            kp_force = np.zeros((n, self.num_keypoints))
         for i, pos_idx, kps in self._kpf_multi:
             pos = sens[:, pos_idx]  # (n, S, 3) contact points
             kp_pos = sens[:, self._kp_pos_idx[kps]]  # (n, K, 3)
             d2 = ((pos[:, :, None, :] - kp_pos[:, None, :, :]) ** 2).sum(-1)  # (n, S, K)
-            near = d2.argmin(-1)  # (n, S)
-            contrib = np.zeros((n, CONTACT_SLOTS, len(kps)))
-            np.put_along_axis(contrib, near[..., None], f[:, i, :, None], axis=2)
-            kp_force[:, kps] += contrib.sum(1)
+            nearest = d2.argmin(-1, keepdims=True) == np.arange(len(kps))  # (n, S, K) one-hot
+            kp_force[:, kps] += np.einsum("nsk,ns->nk", nearest, f[:, i])
         buf["kp_force"][sel] = kp_force
         idx, onehot = self._group_found
         buf["target_contact"][sel] = ((sens[:, idx] > 0) @ onehot) > 0
@@ -592,15 +594,16 @@ def reward_terms(
     gate: (N,) bool contact gate c_t.
     """
     # Reach delta: only net progress of each keypoint beyond its best distance so far.
-    reach = torch.clamp(state.reach_min - kp_dist, min=0.0).mean(dim=1)
+    reach = (state.reach_min - kp_dist).clamp_(min=0.0).mean(dim=1)
     state.reach_min = torch.minimum(state.reach_min, kp_dist)
-    d_goal = torch.linalg.norm(obj_pos - goal_pos, dim=1)
-    target = gate * torch.clamp(state.goal_min - d_goal, min=0.0)
-    state.goal_min = torch.where(gate, torch.minimum(state.goal_min, d_goal), state.goal_min)
+    d_goal = torch.linalg.vector_norm(obj_pos - goal_pos, dim=1)
+    progress = state.goal_min - d_goal  # > 0: nearer to the goal than ever under contact
+    target = (progress * gate).clamp_(min=0.0)
+    state.goal_min = torch.where(gate & (progress > 0), d_goal, state.goal_min)
     at_goal = d_goal <= cfg.success_threshold
     if cfg.success_needs_contact:
         at_goal = at_goal & gate
-    state.hold = torch.where(at_goal, state.hold + 1, torch.zeros_like(state.hold))
+    state.hold = (state.hold + 1) * at_goal  # consecutive steps at the goal
     success = state.hold >= cfg.success_hold_steps
     terms = {
         "reach": reach,
