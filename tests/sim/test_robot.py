@@ -219,6 +219,13 @@ def test_hand_only_controller_maps_to_joint_range(robot):
     assert np.allclose(lo, idx.hand_range[:, 0])
     hi = c.compute({}, np.ones((1, 16)))[0, idx.hand_act]
     assert np.allclose(hi, idx.hand_range[:, 1])
+    # Out of range clips to the ends, NaN counts as 0 (the middle), the input is left alone.
+    a = np.full((1, 16), 5.0)
+    a[0, ::2] = np.nan
+    mid = idx.hand_range.mean(axis=1)
+    out = c.compute({}, a)[0, idx.hand_act]
+    assert np.allclose(out[::2], mid[::2]) and np.allclose(out[1::2], idx.hand_range[1::2, 1])
+    assert np.isnan(a[0, ::2]).all() and (a[0, 1::2] == 5.0).all()
 
 
 def test_builders_refuse_degree_specs():

@@ -22,6 +22,7 @@ import mujoco
 import numpy as np
 import torch
 
+from pipeline.sim.ik import clean_action
 from pipeline.sim.objects import ObjectShape
 from pipeline.sim.robot import ROBOT_BIT, SCENE_BIT, base_spec
 from pipeline.sim.tasks.base import Task, TaskConfig
@@ -72,7 +73,7 @@ class BallController:
 
     def compute(self, buf: dict, action: np.ndarray) -> np.ndarray:
         """Targets move from the ball's measured position, within the arena."""
-        a = np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0)
+        a = clean_action(action)
         self.ctrl[:, self.act] = np.clip(buf["ball_q"] + self.scale * a, -self.limit, self.limit)
         return self.ctrl
 
