@@ -552,6 +552,7 @@ class SimRig:
             mujoco.mj_forward(m, d)
             if goal is not None:
                 self.sim.goal[0] = np.asarray(goal, dtype=np.float64)
+            self.sim.refresh_static(0)  # the clutter may have moved, the goal changed
             self._begin_episode(freeze)
             if self.robot.is_connected:
                 q = self._joint_positions()

@@ -219,6 +219,15 @@ class BatchedSim:
         """Copy i's sensordata into its row of the batch buffer."""
         self._sens_rows[i][:] = self._sensordata[i]
 
+    def refresh_static(self, i: int) -> None:
+        """Re-read copy i's reset-time reads (obstacles, clutter) and take a new `goal[i]`.
+
+        For a state set outside `reset` (the deploy rig replays recorded episodes): those
+        reads are otherwise only taken, and turned into torch, at a reset.
+        """
+        self.task.read_static(self.models[i], self.datas[i], self.buf, i)
+        self._static_t = None
+
     def _step_copy(self, i: int) -> None:
         # Only slices and C calls here: this runs with the GIL held except inside mj_step. The
         # reads happen here, while the copy's data is still in this core's cache (gathered
@@ -236,7 +245,7 @@ class BatchedSim:
         if w[_BADQPOS] or w[_BADQVEL] or w[_BADQACC] or not _norm(self._qacc[i]) <= self._max_qacc:
             self._unstable[i] = True
         else:
-            self._sens_rows[i][:] = self._sensordata[i]
+            self._read(i)
 
     # ----- batch ----------------------------------------------------------------------------
     def reset(self) -> StepResult:

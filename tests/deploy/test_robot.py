@@ -126,6 +126,19 @@ def test_bad_rig_inputs_are_refused(rig):
         CameraTiming(delay_min_s=0.05, delay_max_s=0.01)
 
 
+def test_a_replayed_state_brings_its_goal_and_clutter(rig):
+    task = rig.sim.task
+    goal = np.array([0.1, 0.2, 0.3, 1.0, 0.0, 0.0, 0.0])
+    mocap = rig.data.mocap_pos.copy() + 0.01
+    with rig.lock:
+        rig.reset_to(rig.data.qpos.copy(), np.zeros(rig.model.nv), goal, mocap, freeze=True)
+        rig.monitor.evaluate()
+        reads = rig.sim._obs["reads"]
+    np.testing.assert_allclose(reads["goal_pose"][0].numpy(), goal, atol=1e-6)
+    clutter = mocap[task._mocap]  # the other books
+    np.testing.assert_allclose(reads["non_target"][0].numpy(), clutter, atol=1e-6)
+
+
 def test_a_command_takes_effect_on_the_physics_step_it_arrives_at(rig):
     """The rig steps the physics up to the arrival before applying a command (never onto steps
     that were already in the past) and records the step, which replay reports compare with
