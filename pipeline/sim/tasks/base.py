@@ -2,7 +2,7 @@
 
 A task is split along the line between MuJoCo and torch:
 - per copy, in a worker thread (numpy on one MjData): `reset_copy`; a step's only per-copy read
-  is the sensordata, which `BatchedSim` copies out for all copies at once (MuJoCo's sensors,
+  is one copy of the sensordata into the batch buffer, made by `BatchedSim` (MuJoCo's sensors,
   contact sensors included, do the reading in C: a task that needs more adds sensors);
 - for the whole batch, in numpy: `contact_reads` (keypoint forces, contact and tactile bits);
 - for the whole batch, in torch: the observation groups, the reward terms and success.
