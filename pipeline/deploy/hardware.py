@@ -73,6 +73,25 @@ class XArmConfig:
 
     ip: str = "192.168.1.185"  # the controller box's address (the SDK's examples use this)
     servo_mode: int = 1  # servo motion mode: set_servo_angle_j executes only the last target
+    # The mounted hand as payload (kg; centre of mass in mm, flange frame), sent with
+    # `set_tcp_load` on connect so that the controller's gravity compensation carries it.
+    # None: the simulated LEAP hand's (`pipeline.sim.robot.hand_payload`, zero pose); set both
+    # when your mount adds mass (adapter plate, cables).
+    payload_kg: float | None = None
+    payload_com_mm: tuple[float, float, float] | None = None
+
+    def payload(self) -> tuple[float, list[float]]:
+        """(mass kg, [x, y, z] mm) to send to the controller."""
+        if (self.payload_kg is None) != (self.payload_com_mm is None):
+            raise ValueError("xarm: set payload_kg and payload_com_mm together, or neither")
+        if self.payload_kg is not None and self.payload_com_mm is not None:
+            if not 0.0 <= self.payload_kg <= 3.5:  # the xArm7's rated payload
+                raise ValueError(f"xarm: payload_kg {self.payload_kg} outside 0..3.5 kg")
+            return float(self.payload_kg), [float(v) for v in self.payload_com_mm]
+        from pipeline.sim.robot import hand_payload
+
+        mass, com = hand_payload()
+        return mass, [float(v) * 1e3 for v in com]
 
 
 @dataclass(frozen=True)
@@ -162,12 +181,14 @@ class XArmArm:
             raise HardwareError(f"xArm {self.cfg.ip}: {what} returned code {code}")
 
     def connect(self) -> None:
-        """Connect, clear errors, enable motion, enter servo mode, ready state."""
+        """Connect, clear errors, set the hand's payload, enable motion, servo mode, ready."""
         sdk = self._sdk or import_sdk("xarm.wrapper")
         self.api = api = sdk.XArmAPI(self.cfg.ip, is_radian=True)
         if not getattr(api, "connected", True):
             raise HardwareError(f"no xArm controller answers at {self.cfg.ip}")
         api.clean_error()
+        mass, com_mm = self.cfg.payload()
+        self._check(api.set_tcp_load(mass, com_mm), "set_tcp_load")
         self._check(api.motion_enable(enable=True), "motion_enable")
         self._check(api.set_mode(self.cfg.servo_mode), "set_mode")
         self._check(api.set_state(0), "set_state(0)")

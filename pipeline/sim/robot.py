@@ -1,43 +1,58 @@
-"""LEAP-like hand on an xArm7-like arm, built with MjSpec from primitive geoms.
+"""The LEAP hand on an xArm7, built with MjSpec from their published parameters.
+
+Both robots are data (`pipeline.sim.robot_params`, from the reference models in
+`robot_parameters.md`); the builders here turn the tables into bodies, joints, collision geoms,
+inertials and actuators, and `tests/sim/test_robot_fidelity.py` holds the result to reference
+figures (fingertip positions, joint axes, masses).
 
 Frames. Arm: the vendor's modified D-H table (xArm 7 user manual), one body per joint, hinge
-about the body's z axis. Hand: the palm frame has fingers pointing along +z and the palmar
-(grasping) side facing +x; flexion joints turn about +y so positive angles curl a finger
-towards the palm. A left hand is the mirror image of the right one through the x-z plane.
-
-Every number here is an approximation from public specifications (FACTS.md): LEAP link lengths
-about 1.5x a human hand, XL330-like servos (kp about 3, torque limit about 0.22 N m), the arm's
-home configuration used by public models.
+about the body's z axis. Hand: every body keeps the reference's frame, every joint turns about
+its body's -z axis, so the tables apply unchanged. The palm body is placed on the flange by
+`HandConfig.mount_*`; the default mount puts the wrist end of the palm on the flange with the
+fingers along the flange's +z and the palmar (grasping) side facing the flange's +x (index on
++y for a right hand). A left hand is the mirror image of the right one through the flange's
+x-z plane.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Literal
 
 import mujoco
 import numpy as np
 
+from pipeline.sim.robot_params import (
+    LEAP_EXCLUDES,
+    LEAP_FINGER_JOINTS,
+    LEAP_FINGERS,
+    LEAP_LINKS,
+    LEAP_PALM_INERTIAL,
+    LEAP_RANGES,
+    LEAP_THUMB_JOINTS,
+    LEAP_THUMB_TIP_HULL_MM,
+    LEAP_TIP_HULL_MM,
+    LEAP_TIP_SITE,
+    XARM7_DAMPING,
+    XARM7_FORCE,
+    XARM7_FRICTIONLOSS,
+    XARM7_INERTIALS,
+    XARM7_KP,
+    XARM7_KV,
+    leap_boxes,
+)
+
 Side = Literal["right", "left"]
 
-FINGERS: tuple[str, ...] = ("index", "middle", "ring", "thumb")
-# LEAP layout: three long fingers with (MCP side, MCP flexion, PIP, DIP) and a 4-joint thumb.
-FINGER_JOINTS: tuple[str, ...] = ("mcp_side", "mcp_flex", "pip", "dip")
-THUMB_JOINTS: tuple[str, ...] = ("rot", "twist", "mcp", "ip")
-
-# Joint ranges (rad) of the public LEAP description, rounded.
-FINGER_RANGES: dict[str, tuple[float, float]] = {
-    "mcp_side": (-1.05, 1.05),
-    "mcp_flex": (-0.31, 2.23),
-    "pip": (-0.51, 1.89),
-    "dip": (-0.37, 2.04),
-}
-THUMB_RANGES: dict[str, tuple[float, float]] = {
-    "rot": (-0.35, 2.09),
-    "twist": (-0.47, 2.44),
-    "mcp": (-1.20, 1.90),
-    "ip": (-1.34, 1.88),
-}
+FINGERS: tuple[str, ...] = LEAP_FINGERS
+FINGER_JOINTS: tuple[str, ...] = LEAP_FINGER_JOINTS
+THUMB_JOINTS: tuple[str, ...] = LEAP_THUMB_JOINTS
+FINGER_RANGES: dict[str, tuple[float, float]] = {j: LEAP_RANGES[j] for j in FINGER_JOINTS}
+THUMB_RANGES: dict[str, tuple[float, float]] = {j: LEAP_RANGES[j] for j in THUMB_JOINTS}
+# Links that carry a palmar keypoint, per finger: the authors' 12 (LEAP URDF "pip", "dip",
+# "fingertip" links of each finger, i.e. our proximal, middle and distal links).
+KEYPOINT_LINKS: tuple[str, ...] = ("proximal", "middle", "distal")
 
 # xArm 7 modified D-H rows (alpha_{i-1} rad, a_{i-1} m, d_i m), from the vendor's manual.
 XARM7_MDH: tuple[tuple[float, float, float], ...] = (
@@ -59,43 +74,58 @@ XARM7_LIMITS: tuple[tuple[float, float], ...] = (
     (-2 * np.pi, 2 * np.pi),
 )
 XARM7_HOME: tuple[float, ...] = (0.0, -0.247, 0.0, 0.909, 0.0, 1.156, 0.0)
-XARM7_MASSES: tuple[float, ...] = (2.4, 1.9, 1.6, 1.3, 1.4, 1.2, 0.4)
 
-# Collision bits: the scene collides with everything; hand links do not collide with each
-# other's neighbours through the exclude list; visual-only arm links use contype 0.
+# Collision bits: the scene collides with everything; the robot's geoms collide with the scene
+# but not with each other (see HandConfig.self_collision); visual-only arm links use contype 0.
 SCENE_BIT = 1
 ROBOT_BIT = 2
+
+# Default mount: the reference palm frame has the fingers along +x and the palmar side at -z;
+# turned -90 deg about y, the fingers point along the flange's +z and the palm faces +x. The
+# offset puts the centre of the palm's wrist-end face (reference palm frame (-0.100, -0.0224,
+# -0.0115): the wrist edge, the middle finger's line, mid-thickness) on the flange.
+_MOUNT_QUAT = (float(np.sqrt(0.5)), 0.0, -float(np.sqrt(0.5)), 0.0)
+_MOUNT_POS = (-0.0115, 0.0224, 0.100)
 
 
 @dataclass(frozen=True)
 class HandConfig:
-    """Physical parameters of the LEAP-like hand."""
+    """Physical parameters of the LEAP hand: the reference's unless a comment says otherwise."""
 
-    kp: float = 3.0  # XL330 position gain as used by public LEAP models (N m / rad)
-    torque_limit: float = 0.22  # XL330 current-limited torque (N m)
-    joint_damping: float = 0.2  # N m s / rad, public LEAP models
-    armature: float = 0.0015  # reflected rotor inertia, public LEAP models
-    friction: float = 1.0  # finger pads are rubbery
-    link_width: float = 0.022  # finger width across (y), LEAP is about 2.2 cm
-    link_thickness: float = 0.02  # finger depth (x)
-    finger_spacing: float = 0.038  # distance between neighbouring finger roots
-    proximal: float = 0.050  # MCP -> PIP
-    middle: float = 0.036  # PIP -> DIP
-    distal: float = 0.042  # DIP -> tip
-    palm_half: tuple[float, float, float] = (0.015, 0.055, 0.05)  # half extents (x, y, z)
-    link_mass: float = 0.03  # kg per finger link (servo + bracket)
-    palm_mass: float = 0.4
+    kp: float = 3.0  # position gain of the reference model (N m / rad)
+    kv: float = 0.01  # actuator velocity gain of the reference model (N m s / rad)
+    torque_limit: float = 0.95  # URDF effort limit (N m); the servos' current limit is lower
+    joint_damping: float = 0.03  # N m s / rad, reference
+    frictionloss: float = 0.001  # N m, reference
+    # Not in the reference (URDFs carry none): the XL330's reflected rotor inertia through its
+    # 288:1 gearbox, as public MuJoCo LEAP models use. Without it a distal link (16 g) under
+    # kp 3 oscillates at ~450 rad/s, beyond what a 5 ms step integrates stably.
+    armature: float = 0.0015
+    # Sliding friction of every hand geom. The reference uses 0.2 (0.5 on the tips) with its
+    # very stiff contacts; our tasks' contact model (soft default solref, elliptic cones) was
+    # tuned with rubbery pads at 1.0.
+    friction: float = 1.0
+    # The palm body's frame in the flange frame (see the module docstring).
+    mount_pos: tuple[float, float, float] = _MOUNT_POS
+    mount_quat: tuple[float, float, float, float] = _MOUNT_QUAT
+    # Contacts between the hand's own links (with the reference's exclusions). Off by default:
+    # the tasks were built and timed without them.
+    self_collision: bool = False
 
 
 @dataclass(frozen=True)
 class ArmConfig:
-    """Physical parameters of the xArm7-like arm."""
+    """Physical parameters of the xArm7: the reference's gains, damping and inertials."""
 
-    kp: tuple[float, ...] = (1500.0, 1500.0, 1000.0, 1000.0, 500.0, 500.0, 300.0)
-    damping: tuple[float, ...] = (60.0, 60.0, 40.0, 40.0, 15.0, 15.0, 8.0)
-    torque_limit: tuple[float, ...] = (50.0, 50.0, 32.0, 32.0, 32.0, 20.0, 20.0)
+    kp: tuple[float, ...] = XARM7_KP
+    kv: tuple[float, ...] = XARM7_KV
+    torque_limit: tuple[float, ...] = XARM7_FORCE
+    damping: tuple[float, ...] = XARM7_DAMPING
+    frictionloss: float = XARM7_FRICTIONLOSS
+    # Not published: harmonic-drive reflected rotor inertia, order of magnitude. It keeps the
+    # wrist servos (kp 800 on the hand's small inertia) stable at a 5 ms step.
     armature: float = 0.1
-    link_radius: float = 0.045
+    link_radius: float = 0.045  # collision capsules along the D-H segments
     collide_from_link: int = 5  # links before this one cannot reach the workspace: no contacts
 
 
@@ -106,13 +136,15 @@ class HandNames:
     prefix: str
     side: Side
     root_body: str
-    joints: list[str] = field(default_factory=list)  # 16, LEAP order
+    joints: list[str] = field(default_factory=list)  # 16, LEAP motor order
     actuators: list[str] = field(default_factory=list)  # 16, same order as joints
     link_bodies: list[str] = field(default_factory=list)  # palm + every finger link
     fingertip_bodies: list[str] = field(default_factory=list)  # 4 distal links, FINGERS order
+    fingertip_sites: list[str] = field(default_factory=list)  # 4 tip points, FINGERS order
     keypoint_sites: list[str] = field(default_factory=list)  # L palmar keypoints
     keypoint_finger: list[int] = field(default_factory=list)  # (L,) finger index per keypoint
     keypoint_normals: list[tuple[float, float, float]] = field(default_factory=list)  # site frame
+    ref_bodies: dict[str, str] = field(default_factory=dict)  # reference body name -> ours
 
 
 @dataclass
@@ -124,6 +156,7 @@ class ArmNames:
     # body frame gives the joint's anchor and axis (the flange Jacobian is read from them).
     links: list[str] = field(default_factory=list)
     actuators: list[str] = field(default_factory=list)
+    base_body: str = "xarm_base"
     flange_body: str = "xarm_link7"
     flange_site: str = "flange"
 
@@ -148,12 +181,21 @@ def _quat_z_to(direction: np.ndarray) -> list[float]:
     return [float(np.cos(half)), *(axis * np.sin(half)).tolist()]
 
 
+def _set_inertial(body: mujoco.MjsBody, mass: float, com, inertia, iquat) -> None:
+    body.mass = mass
+    body.ipos = list(com)
+    body.inertia = list(inertia)
+    body.iquat = list(iquat)
+    body.explicitinertial = True  # the geoms only collide; they add no mass
+
+
 def build_arm(spec: mujoco.MjSpec, cfg: ArmConfig, base_pos=(0.0, 0.0, 0.0)) -> ArmNames:
-    """Add the xArm7-like arm to `spec.worldbody`; returns its element names."""
+    """Add the xArm7 to `spec.worldbody`; returns its element names."""
     if spec.compiler.degree:
         raise ValueError("build_arm expects a spec in radians: set spec.compiler.degree = False")
     names = ArmNames()
-    parent = spec.worldbody.add_body(name="xarm_base", pos=list(base_pos))
+    parent = spec.worldbody.add_body(name=names.base_body, pos=list(base_pos))
+    _set_inertial(parent, *XARM7_INERTIALS[0])
     parent.add_geom(
         type=mujoco.mjtGeom.mjGEOM_CYLINDER,
         size=[0.06, 0.06, 0],
@@ -167,9 +209,8 @@ def build_arm(spec: mujoco.MjSpec, cfg: ArmConfig, base_pos=(0.0, 0.0, 0.0)) -> 
     for i, (alpha, a, d) in enumerate(rows):
         # Modified D-H: T = RotX(alpha) TransX(a) RotZ(q) TransZ(d); RotZ(q) is the joint.
         pos = [a, -d * np.sin(alpha), d * np.cos(alpha)]
-        body = parent.add_body(
-            name=f"xarm_link{i + 1}", pos=pos, quat=_quat_x(alpha), mass=XARM7_MASSES[i]
-        )
+        body = parent.add_body(name=f"xarm_link{i + 1}", pos=pos, quat=_quat_x(alpha))
+        _set_inertial(body, *XARM7_INERTIALS[i + 1])
         body.gravcomp = 1.0  # the vendor controller compensates gravity
         joint = body.add_joint(
             name=f"xarm_joint{i + 1}",
@@ -177,6 +218,7 @@ def build_arm(spec: mujoco.MjSpec, cfg: ArmConfig, base_pos=(0.0, 0.0, 0.0)) -> 
             axis=[0, 0, 1],
             range=list(XARM7_LIMITS[i]),
             damping=cfg.damping[i],
+            frictionloss=cfg.frictionloss,
             armature=cfg.armature,
         )
         joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
@@ -208,7 +250,7 @@ def build_arm(spec: mujoco.MjSpec, cfg: ArmConfig, base_pos=(0.0, 0.0, 0.0)) -> 
             )
         act = spec.add_actuator(name=f"xarm_act{i + 1}", target=joint.name)
         act.trntype = mujoco.mjtTrn.mjTRN_JOINT
-        act.set_to_position(kp=cfg.kp[i])
+        act.set_to_position(kp=cfg.kp[i], kv=cfg.kv[i])
         act.ctrlrange = list(XARM7_LIMITS[i])
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
         act.forcerange = [-cfg.torque_limit[i], cfg.torque_limit[i]]
@@ -219,159 +261,208 @@ def build_arm(spec: mujoco.MjSpec, cfg: ArmConfig, base_pos=(0.0, 0.0, 0.0)) -> 
     return names
 
 
+class _Mirror:
+    """Maps the right hand's local coordinates to the left hand's (reflection of y)."""
+
+    def __init__(self, side: Side):
+        self.left = side == "left"
+
+    def p(self, v) -> list[float]:  # points and polar vectors
+        x, y, z = (float(c) for c in v)
+        return [x, -y, z] if self.left else [x, y, z]
+
+    def axis(self, v) -> list[float]:  # rotation axes (pseudovectors): det(M) M v
+        x, y, z = (float(c) for c in v)
+        return [-x, y, -z] if self.left else [x, y, z]
+
+    def q(self, quat) -> list[float]:  # rotations R -> M R M
+        w, x, y, z = (float(c) for c in quat)
+        return [w, -x, y, -z] if self.left else [w, x, y, z]
+
+
+def _add_leap_links(
+    spec: mujoco.MjSpec,
+    parent: mujoco.MjsBody,
+    cfg: HandConfig,
+    side: Side,
+    prefix: str,
+    names: HandNames,
+) -> dict[str, mujoco.MjsBody]:
+    """Palm and finger bodies, joints, inertials and collision geoms; returns bodies by ref name."""
+    mir = _Mirror(side)
+    geom_kw = dict(
+        contype=ROBOT_BIT,
+        conaffinity=SCENE_BIT | (ROBOT_BIT if cfg.self_collision else 0),
+        friction=[cfg.friction, 0.005, 0.0001],
+    )
+
+    def add_boxes(body, boxes, rgba) -> None:
+        for box in boxes:
+            half, pos = box[0], box[1]
+            quat = box[2] if len(box) > 2 else (1.0, 0.0, 0.0, 0.0)
+            body.add_geom(
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=list(half),
+                pos=mir.p(pos),
+                quat=mir.q(quat),
+                rgba=rgba,
+                **geom_kw,
+            )
+
+    palm = parent.add_body(
+        name=names.root_body, pos=mir.p(cfg.mount_pos), quat=mir.q(cfg.mount_quat)
+    )
+    mass, com, inertia, iquat = LEAP_PALM_INERTIAL
+    _set_inertial(palm, mass, mir.p(com), inertia, mir.q(iquat))
+    palm.gravcomp = 1.0  # the arm controller carries the hand (told its payload on the real arm)
+    add_boxes(palm, leap_boxes(None, "palm"), [0.2, 0.2, 0.22, 1])
+    # The middle of the palmar face, for users and pictures.
+    palm.add_site(name=f"{prefix}palm_center", pos=mir.p((-0.05, -0.0224, -0.035)), size=[0.005])
+    names.link_bodies.append(palm.name)
+    bodies = {"palm": palm}
+    names.ref_bodies["palm"] = palm.name
+    for finger in FINGERS:
+        for lp in LEAP_LINKS[finger]:
+            body = bodies[lp.parent].add_body(
+                name=f"{prefix}{finger}_{lp.link}", pos=mir.p(lp.pos), quat=mir.q(lp.quat)
+            )
+            _set_inertial(body, lp.mass, mir.p(lp.com), lp.inertia, mir.q(lp.iquat))
+            j = body.add_joint(
+                name=f"{prefix}{finger}_{lp.joint}",
+                type=mujoco.mjtJoint.mjJNT_HINGE,
+                axis=mir.axis((0.0, 0.0, -1.0)),
+                range=list(LEAP_RANGES[lp.joint]),
+                damping=cfg.joint_damping,
+                frictionloss=cfg.frictionloss,
+                armature=cfg.armature,
+            )
+            j.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+            bodies[lp.ref] = body
+            names.ref_bodies[lp.ref] = body.name
+            names.link_bodies.append(body.name)
+            dark = lp.link == "base" or (finger == "thumb" and lp.link == "proximal")
+            rgba = [0.25, 0.25, 0.27, 1] if dark else [0.92, 0.92, 0.92, 1]
+            add_boxes(body, leap_boxes(finger, lp.link), rgba)
+        distal = bodies[LEAP_LINKS[finger][-1].ref]
+        hull = LEAP_THUMB_TIP_HULL_MM if finger == "thumb" else LEAP_TIP_HULL_MM
+        mesh = spec.add_mesh(
+            name=f"{prefix}{finger}_pad",
+            uservert=np.array([mir.p(v) for v in hull], dtype=float).ravel() * 1e-3,
+        )
+        distal.add_geom(
+            name=f"{prefix}{finger}_pad",
+            type=mujoco.mjtGeom.mjGEOM_MESH,
+            meshname=mesh.name,
+            rgba=[1.0, 1.0, 1.0, 1],
+            **geom_kw,
+        )
+        tip = distal.add_site(
+            name=f"{prefix}{finger}_tip", pos=mir.p(LEAP_TIP_SITE[finger]), size=[0.004]
+        )
+        names.fingertip_bodies.append(distal.name)
+        names.fingertip_sites.append(tip.name)
+    for finger in FINGERS:
+        joints = THUMB_JOINTS if finger == "thumb" else FINGER_JOINTS
+        names.joints.extend(f"{prefix}{finger}_{j}" for j in joints)  # motor order
+    for a, b in LEAP_EXCLUDES:
+        spec.add_exclude(bodyname1=bodies[a].name, bodyname2=bodies[b].name)
+    return bodies
+
+
+def _ray_to_body(model, data, geoms, start, direction) -> np.ndarray | None:
+    """First point where a ray meets any of `geoms`, or None."""
+    best = np.inf
+    for g in geoms:
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+            dist = mujoco.mj_rayMesh(model, data, g, start, direction)
+        else:
+            dist = mujoco.mju_rayGeom(
+                data.geom_xpos[g],
+                data.geom_xmat[g],
+                model.geom_size[g],
+                start,
+                direction,
+                int(model.geom_type[g]),
+            )
+        if 0 <= dist < best:
+            best = dist
+    return None if not np.isfinite(best) else start + best * direction
+
+
+@lru_cache(maxsize=1)
+def _keypoint_frames() -> tuple[tuple[str, str, tuple[float, ...], tuple[float, ...]], ...]:
+    """Right-hand palmar keypoints: (finger, link, position, outward normal) in the link frame.
+
+    Derived from the link geometry once: a finger's palmar direction is where its last joint's
+    flexion moves the fingertip (at the zero pose); each keypoint is where a ray along minus
+    that direction, aimed at the centre of the link's geoms, first meets the link's surface.
+    """
+    spec = base_spec()
+    names = HandNames(prefix="", side="right", root_body="palm")
+    _add_leap_links(spec, spec.worldbody, HandConfig(mount_pos=(0, 0, 0)), "right", "", names)
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    out = []
+    for fi, finger in enumerate(FINGERS):
+        distal = model.body(names.fingertip_bodies[fi]).id
+        joint = model.body_jntadr[distal]
+        tip = data.site_xpos[model.site(names.fingertip_sites[fi]).id]
+        normal = np.cross(data.xaxis[joint], tip - data.xanchor[joint])
+        normal /= np.linalg.norm(normal)
+        for link in KEYPOINT_LINKS:
+            b = model.body(f"{finger}_{link}").id
+            geoms = np.flatnonzero(model.geom_bodyid == b)
+            # Aim at the pad mesh's centre on the distal link; elsewhere at each geom's centre,
+            # keeping the most palmar surface point found.
+            mesh = [g for g in geoms if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH]
+            aims = data.geom_xpos[mesh[:1] if mesh else geoms]
+            hits = [_ray_to_body(model, data, geoms, a + 0.05 * normal, -normal) for a in aims]
+            hits = [h for h in hits if h is not None]
+            if not hits:
+                raise RuntimeError(f"no palmar surface found on the {finger} {link} link")
+            point = max(hits, key=lambda h: float(h @ normal))
+            rot = data.xmat[b].reshape(3, 3)
+            local = rot.T @ (point - data.xpos[b])
+            out.append((finger, link, tuple(local.tolist()), tuple((rot.T @ normal).tolist())))
+    return tuple(out)
+
+
 def build_hand(
     spec: mujoco.MjSpec,
     parent: mujoco.MjsBody,
     cfg: HandConfig,
     side: Side = "right",
     prefix: str = "rh_",
-    pos=(0.0, 0.0, 0.0),
-    quat=(1.0, 0.0, 0.0, 0.0),
 ) -> HandNames:
-    """Add a LEAP-like hand under `parent` (e.g. the arm flange); returns its element names."""
-    # Mirror for the left hand: points and normals flip y; rotation axes are pseudovectors.
-    m = np.diag([1.0, -1.0, 1.0]) if side == "left" else np.eye(3)
-
-    def P(*xyz: float) -> list[float]:
-        return (m @ np.asarray(xyz, dtype=float)).tolist()
-
-    def A(*xyz: float) -> list[float]:
-        v = np.asarray(xyz, dtype=float)
-        return (np.linalg.det(m) * (m @ v)).tolist()
-
+    """Add a LEAP hand under `parent` (e.g. the arm flange); returns its element names."""
+    if spec.compiler.degree:
+        raise ValueError("build_hand expects a spec in radians: set spec.compiler.degree = False")
     names = HandNames(prefix=prefix, side=side, root_body=f"{prefix}palm")
-    w, t = cfg.link_width / 2, cfg.link_thickness / 2
-    palm = parent.add_body(name=names.root_body, pos=list(pos), quat=list(quat))
-    palm.gravcomp = 1.0  # the arm controller carries the hand's weight too
-    ph = cfg.palm_half
-    palm.add_geom(
-        name=f"{prefix}palm_geom",
-        type=mujoco.mjtGeom.mjGEOM_BOX,
-        size=list(ph),
-        pos=[0, 0, ph[2]],
-        mass=cfg.palm_mass,
-        contype=ROBOT_BIT,
-        conaffinity=SCENE_BIT,
-        friction=[cfg.friction, 0.005, 0.0001],
-        rgba=[0.2, 0.2, 0.22, 1],
-    )
-    palm.add_site(name=f"{prefix}palm_center", pos=P(ph[0], 0, ph[2]), size=[0.005, 0, 0])
-    names.link_bodies.append(palm.name)
-
-    def add_joint(body, jname: str, axis, rng) -> None:
-        j = body.add_joint(
-            name=f"{prefix}{jname}",
-            type=mujoco.mjtJoint.mjJNT_HINGE,
-            axis=axis,
-            range=list(rng),
-            damping=cfg.joint_damping,
-            armature=cfg.armature,
+    _add_leap_links(spec, parent, cfg, side, prefix, names)
+    mir = _Mirror(side)
+    for finger, link, pos, normal in _keypoint_frames():
+        body = spec.body(f"{prefix}{finger}_{link}")
+        site = body.add_site(
+            name=f"{body.name}_kp",
+            pos=mir.p(pos),
+            quat=_quat_z_to(np.array(mir.p(normal))),
+            size=[0.004, 0, 0],
+            rgba=[1, 0.1, 0.1, 1],
+            group=2,
         )
-        j.limited = mujoco.mjtLimited.mjLIMITED_TRUE
-        names.joints.append(j.name)
-
-    def add_link(body, length: float, along: str, color, finger_idx: int, keypoint: bool) -> None:
-        # A box from the joint to the next joint; `along` is the axis the link extends on.
-        half = [t, w, length / 2] if along == "z" else [t, length / 2, w]
-        center = [0, 0, length / 2] if along == "z" else [0, length / 2, 0]
-        body.add_geom(
-            type=mujoco.mjtGeom.mjGEOM_BOX,
-            size=half,
-            pos=P(*center),
-            mass=cfg.link_mass,
-            contype=ROBOT_BIT,
-            conaffinity=SCENE_BIT,
-            friction=[cfg.friction, 0.005, 0.0001],
-            rgba=color,
-        )
-        names.link_bodies.append(body.name)
-        if keypoint:
-            # On the palmar face (+x), 60% along the link: where the pad meets an object.
-            kp_pos = [t, 0, 0.6 * length] if along == "z" else [t, 0.6 * length, 0]
-            normal = m @ np.array([1.0, 0.0, 0.0])
-            site = body.add_site(
-                name=f"{body.name}_kp",
-                pos=P(*kp_pos),
-                quat=_quat_z_to(normal),
-                size=[0.004, 0, 0],
-                rgba=[1, 0.1, 0.1, 1],
-                group=2,
-            )
-            names.keypoint_sites.append(site.name)
-            names.keypoint_finger.append(finger_idx)
-            names.keypoint_normals.append((0.0, 0.0, 1.0))
-
-    # Three long fingers on the top edge of the palm; index next to the thumb (+y on a right hand).
-    for fi, finger in enumerate(FINGERS[:3]):
-        y = cfg.finger_spacing * (1 - fi)
-        color = [0.95, 0.95, 0.95, 1]
-        base = palm.add_body(name=f"{prefix}{finger}_base", pos=P(0, y, 2 * ph[2]))
-        add_joint(base, f"{finger}_mcp_side", A(1, 0, 0), FINGER_RANGES["mcp_side"])
-        base.add_geom(
-            type=mujoco.mjtGeom.mjGEOM_BOX,
-            size=[t, w, 0.006],
-            pos=[0, 0, 0.006],
-            mass=cfg.link_mass,
-            contype=ROBOT_BIT,
-            conaffinity=SCENE_BIT,
-            rgba=[0.3, 0.3, 0.3, 1],
-        )
-        names.link_bodies.append(base.name)
-        prox = base.add_body(name=f"{prefix}{finger}_proximal", pos=[0, 0, 0.012])
-        add_joint(prox, f"{finger}_mcp_flex", A(0, 1, 0), FINGER_RANGES["mcp_flex"])
-        add_link(prox, cfg.proximal, "z", color, fi, keypoint=True)
-        mid = prox.add_body(name=f"{prefix}{finger}_middle", pos=[0, 0, cfg.proximal])
-        add_joint(mid, f"{finger}_pip", A(0, 1, 0), FINGER_RANGES["pip"])
-        add_link(mid, cfg.middle, "z", color, fi, keypoint=True)
-        dist = mid.add_body(name=f"{prefix}{finger}_distal", pos=[0, 0, cfg.middle])
-        add_joint(dist, f"{finger}_dip", A(0, 1, 0), FINGER_RANGES["dip"])
-        add_link(dist, cfg.distal, "z", color, fi, keypoint=True)
-        dist.add_site(name=f"{prefix}{finger}_tip", pos=[0, 0, cfg.distal], size=[0.004, 0, 0])
-        names.fingertip_bodies.append(dist.name)
-
-    # Thumb: rooted low on the palm's thumb side, extending along +y, opposing the fingers.
-    fi = 3
-    color = [0.95, 0.9, 0.85, 1]
-    tb = palm.add_body(name=f"{prefix}thumb_base", pos=P(t, ph[1], 0.35 * ph[2]))
-    add_joint(tb, "thumb_rot", A(0, 0, -1), THUMB_RANGES["rot"])
-    tb.add_geom(
-        type=mujoco.mjtGeom.mjGEOM_BOX,
-        size=[t, 0.006, w],
-        pos=P(0, 0.006, 0),
-        mass=cfg.link_mass,
-        contype=ROBOT_BIT,
-        conaffinity=SCENE_BIT,
-        rgba=[0.3, 0.3, 0.3, 1],
-    )
-    names.link_bodies.append(tb.name)
-    tp = tb.add_body(name=f"{prefix}thumb_proximal", pos=P(0, 0.012, 0))
-    add_joint(tp, "thumb_twist", A(0, 1, 0), THUMB_RANGES["twist"])
-    add_link(tp, cfg.proximal * 0.8, "y", color, fi, keypoint=True)
-    tm = tp.add_body(name=f"{prefix}thumb_middle", pos=P(0, cfg.proximal * 0.8, 0))
-    add_joint(tm, "thumb_mcp", A(0, 0, -1), THUMB_RANGES["mcp"])
-    add_link(tm, cfg.middle, "y", color, fi, keypoint=True)
-    td = tm.add_body(name=f"{prefix}thumb_distal", pos=P(0, cfg.middle, 0))
-    add_joint(td, "thumb_ip", A(0, 0, -1), THUMB_RANGES["ip"])
-    add_link(td, cfg.distal * 1.1, "y", color, fi, keypoint=True)
-    td.add_site(name=f"{prefix}thumb_tip", pos=P(0, cfg.distal * 1.1, 0), size=[0.004, 0, 0])
-    names.fingertip_bodies.append(td.name)
-
+        names.keypoint_sites.append(site.name)
+        names.keypoint_finger.append(FINGERS.index(finger))
+        names.keypoint_normals.append((0.0, 0.0, 1.0))
     for jname in names.joints:
         act = spec.add_actuator(name=f"{jname}_act", target=jname)
         act.trntype = mujoco.mjtTrn.mjTRN_JOINT
-        act.set_to_position(kp=cfg.kp)
-        rng = (FINGER_RANGES | THUMB_RANGES)[jname.split("_", 2)[-1]]
-        act.ctrlrange = list(rng)
+        act.set_to_position(kp=cfg.kp, kv=cfg.kv)
+        act.ctrlrange = list(LEAP_RANGES[jname.removeprefix(prefix).split("_", 1)[1]])
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
         act.forcerange = [-cfg.torque_limit, cfg.torque_limit]
         act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
         names.actuators.append(act.name)
-
-    # Neighbouring links touch at their joints; the palm touches every finger root.
-    for body_name in names.link_bodies[1:]:
-        b = spec.body(body_name)
-        parent_name = b.parent.name
-        spec.add_exclude(bodyname1=parent_name, bodyname2=body_name)
     return names
 
 
@@ -465,6 +556,22 @@ def base_spec(timestep: float = 0.005) -> mujoco.MjSpec:
     spec.worldbody.add_light(pos=[0.5, -0.5, 1.5], dir=[-0.3, 0.3, -1], diffuse=[0.8, 0.8, 0.8])
     spec.worldbody.add_light(pos=[-0.5, 0.5, 2.0], dir=[0.2, -0.2, -1], diffuse=[0.4, 0.4, 0.4])
     return spec
+
+
+def hand_payload(cfg: HandConfig | None = None, side: Side = "right") -> tuple[float, np.ndarray]:
+    """The mounted hand as the arm's payload: mass (kg) and centre of mass (m, flange frame).
+
+    At the hand's zero pose, from the same model the tasks simulate: what the real arm must be
+    told (xArm `set_tcp_load`) so that its gravity compensation carries the hand.
+    """
+    spec = base_spec()
+    flange = spec.worldbody.add_body(name="flange")
+    build_hand(spec, flange, cfg or HandConfig(), side=side, prefix="")
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    b = model.body("flange").id
+    return float(model.body_subtreemass[b]), data.subtree_com[b].copy()
 
 
 def add_robot(

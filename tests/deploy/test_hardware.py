@@ -56,6 +56,10 @@ def fake_xarm_sdk(angles: list[float] | None = None) -> ModuleType:
             self.calls.append(("clean_error",))
             return 0
 
+        def set_tcp_load(self, weight, center_of_gravity):
+            self.calls.append(("set_tcp_load", weight, list(center_of_gravity)))
+            return 0
+
         def motion_enable(self, enable=True):
             self.calls.append(("motion_enable", enable))
             return 0
@@ -269,6 +273,11 @@ def test_xarm_streams_radian_joint_targets_in_servo_mode():
     assert api.port == "10.0.0.2" and api.is_radian
     assert ("motion_enable", True) in api.calls and ("set_mode", 1) in api.calls
     assert api.calls.index(("set_mode", 1)) < api.calls.index(("set_state", 0))
+    # The controller is told the LEAP hand's payload before motion is enabled.
+    load = next(c for c in api.calls if c[0] == "set_tcp_load")
+    assert api.calls.index(load) < api.calls.index(("motion_enable", True))
+    assert load[1] == pytest.approx(0.746, rel=0.01)
+    assert 40 < load[2][2] < 150  # mm along the flange axis: the palm and fingers' centre
     np.testing.assert_allclose(arm.read(), START_Q)  # 7 joints, the extra value dropped
     arm.write(np.arange(7) * 0.1)
     assert api.calls[-1] == (
@@ -277,6 +286,16 @@ def test_xarm_streams_radian_joint_targets_in_servo_mode():
     )
     arm.disconnect()
     assert api.calls[-2:] == [("set_state", 4), ("disconnect",)]
+
+
+def test_xarm_payload_from_the_config():
+    sdk = fake_xarm_sdk()
+    XArmArm(XArmConfig(payload_kg=0.9, payload_com_mm=(0, 0, 70)), sdk).connect()
+    assert ("set_tcp_load", 0.9, [0.0, 0.0, 70.0]) in sdk.XArmAPI.instances[-1].calls
+    with pytest.raises(ValueError, match="together"):
+        XArmConfig(payload_kg=0.9).payload()
+    with pytest.raises(ValueError, match="0..3.5"):
+        XArmConfig(payload_kg=9.0, payload_com_mm=(0, 0, 0)).payload()
 
 
 def test_xarm_error_codes_raise():

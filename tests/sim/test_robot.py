@@ -37,34 +37,53 @@ def test_layout_matches_leap(robot):
             s for s, k in zip(hand.keypoint_sites, hand.keypoint_finger, strict=True) if k == f
         ]
         assert {n.split("_")[2] for n in names} == {"proximal", "middle", "distal"}
-    # XL330-like servos: torque limited.
-    assert np.allclose(np.abs(model.actuator_forcerange[idx.hand_act]), 0.22)
+    # The reference's position servos: torque limited at the URDF effort.
+    assert np.allclose(np.abs(model.actuator_forcerange[idx.hand_act]), 0.95)
+
+
+def _inside(model, data, geoms, p) -> bool:
+    """Whether world point p lies inside any of the (box or convex mesh) geoms."""
+    for g in geoms:
+        rot, center = data.geom_xmat[g].reshape(3, 3), data.geom_xpos[g]
+        local = rot.T @ (p - center)
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
+            if np.all(np.abs(local) <= model.geom_size[g] + 1e-9):
+                return True
+        else:  # a convex mesh: inside every face plane of its hull
+            m = model.mesh(model.geom_dataid[g])
+            verts = model.mesh_vert[m.vertadr[0] : m.vertadr[0] + m.vertnum[0]]
+            faces = model.mesh_face[m.faceadr[0] : m.faceadr[0] + m.facenum[0]]
+            a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+            n = np.cross(b - a, c - a)
+            n *= np.sign(np.einsum("ij,ij->i", n, a - verts.mean(0)))[:, None]
+            if np.all(np.einsum("ij,ij->i", n, local - a) <= 1e-12):
+                return True
+    return False
 
 
 def test_keypoint_normals_point_out_of_the_palmar_surface(robot):
-    model, idx, _ = robot
+    model, idx, hand = robot
     data = mujoco.MjData(model)
     data.qpos[idx.arm_qpos] = XARM7_HOME
     mujoco.mj_forward(model, data)
-    palm_normal = data.xmat[idx.palm_body].reshape(3, 3)[:, 0]  # palmar side is +x of the palm
+    palm_normal = data.xmat[idx.palm_body].reshape(3, 3) @ [0, 0, -1]  # reference palm: -z
+    flange_x = data.site_xmat[idx.flange_site].reshape(3, 3)[:, 0]
+    assert palm_normal @ flange_x > 0.999  # the default mount: the palm faces the flange's +x
+    thumb_tip = data.site_xpos[model.site(hand.fingertip_sites[3]).id]
     for s, f in zip(idx.keypoint_sites, idx.keypoint_finger, strict=True):
         n = data.site_xmat[s].reshape(3, 3)[:, 2]
+        p = data.site_xpos[s]
         if f < 3:  # the long fingers are straight at zero: their pads face the palm's way
             assert n @ palm_normal > 0.99
-        # A point just outside along the normal is outside the link geom (normal is outward).
-        body = model.site_bodyid[s]
-        geoms = np.flatnonzero(model.geom_bodyid == body)
-        p_out = data.site_xpos[s] + 2e-3 * n
-        p_in = data.site_xpos[s] - 2e-3 * n
-        g = geoms[0]
-        rot, center = data.geom_xmat[g].reshape(3, 3), data.geom_xpos[g]
-
-        def local(p, rot=rot, center=center):
-            return rot.T @ (p - center)
-
-        half = model.geom_size[g]
-        assert np.any(np.abs(local(p_out)) > half + 1e-9)
-        assert np.all(np.abs(local(p_in)) <= half + 1e-9)
+        else:  # the real thumb's pads face the fingers at zero (its flexion moves it there)
+            assert n @ (data.site_xpos[model.site(hand.fingertip_sites[1]).id] - thumb_tip) > 0
+        # On the link's surface: just inside along the normal is inside, just outside is not.
+        geoms = np.flatnonzero(model.geom_bodyid == model.site_bodyid[s])
+        assert _inside(model, data, geoms, p - 1e-3 * n)
+        assert not _inside(model, data, geoms, p + 1e-3 * n)
+        # Nothing else of the hand covers it.
+        others = np.setdiff1d(idx.hand_geoms, geoms)
+        assert not _inside(model, data, others, p + 1e-3 * n)
 
 
 def test_left_hand_mirrors_right():
