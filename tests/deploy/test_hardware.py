@@ -294,7 +294,7 @@ def test_xarm_payload_from_the_config():
     assert ("set_tcp_load", 0.9, [0.0, 0.0, 70.0]) in sdk.XArmAPI.instances[-1].calls
     with pytest.raises(ValueError, match="together"):
         XArmConfig(payload_kg=0.9).payload()
-    with pytest.raises(ValueError, match="0..3.5"):
+    with pytest.raises(ValueError, match=r"0\.\.3\.5"):
         XArmConfig(payload_kg=9.0, payload_com_mm=(0, 0, 0)).payload()
 
 

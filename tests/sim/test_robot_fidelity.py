@@ -17,8 +17,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from pipeline.sim.robot import RobotIndex, add_robot, base_spec, build_hand
-from pipeline.sim.robot import HandConfig
+from pipeline.sim.robot import HandConfig, RobotIndex, add_robot, base_spec, build_hand
 
 REF = json.loads((Path(__file__).with_name("leap_reference_fk.json")).read_text())
 
@@ -91,7 +90,7 @@ def test_fingertips_and_axes_match_the_reference_at_zero_and_random_poses(robot)
 def test_side_joint_rides_on_the_flexing_link(robot):
     # The real hand flexes first: at 1.5 rad of MCP flexion its side axis has turned with the
     # finger, so a side command swings the tip a long way (49 mm for 0.5 rad in the issue).
-    model, idx, _, hand = robot
+    model, _, _, hand = robot
     data = mujoco.MjData(model)
     side, flex = (model.joint(f"rh_index_{j}").qposadr[0] for j in ("mcp_side", "mcp_flex"))
     tip = model.site(hand.fingertip_sites[0]).id
@@ -154,7 +153,8 @@ def test_left_hand_is_the_mirror_of_the_right():
     data.qpos[:] = np.random.default_rng(1).uniform(-0.3, 1.0, model.nq)
     data.qpos[16:] = data.qpos[:16]
     mujoco.mj_forward(model, data)
-    for a, b in zip(r.fingertip_sites + r.keypoint_sites, lh.fingertip_sites + lh.keypoint_sites):
+    right, left = r.fingertip_sites + r.keypoint_sites, lh.fingertip_sites + lh.keypoint_sites
+    for a, b in zip(right, left, strict=True):
         pa, pb = data.site_xpos[model.site(a).id], data.site_xpos[model.site(b).id]
         assert np.allclose(pa * [1, -1, 1], pb, atol=1e-9)
     assert model.body_subtreemass[model.body("l").id] == pytest.approx(LEAP_TOTAL_MASS, rel=0.01)
