@@ -76,9 +76,11 @@ XARM7_LIMITS: tuple[tuple[float, float], ...] = (
 XARM7_HOME: tuple[float, ...] = (0.0, -0.247, 0.0, 0.909, 0.0, 1.156, 0.0)
 
 # Collision bits: the scene collides with everything; the robot's geoms collide with the scene
-# but not with each other (see HandConfig.self_collision); visual-only arm links use contype 0.
+# but not with each other; with HandConfig.self_collision the hand's links also carry HAND_BIT
+# and touch each other (never the arm). Visual-only arm links use contype 0.
 SCENE_BIT = 1
 ROBOT_BIT = 2
+HAND_BIT = 4
 
 # Default mount: the reference palm frame has the fingers along +x and the palmar side at -z;
 # turned -90 deg about y, the fingers point along the flange's +z and the palm faces +x. The
@@ -290,9 +292,10 @@ def _add_leap_links(
 ) -> dict[str, mujoco.MjsBody]:
     """Palm and finger bodies, joints, inertials and collision geoms; returns bodies by ref name."""
     mir = _Mirror(side)
+    hand_bit = HAND_BIT if cfg.self_collision else 0
     geom_kw = dict(
-        contype=ROBOT_BIT,
-        conaffinity=SCENE_BIT | (ROBOT_BIT if cfg.self_collision else 0),
+        contype=ROBOT_BIT | hand_bit,
+        conaffinity=SCENE_BIT | hand_bit,
         friction=[cfg.friction, 0.005, 0.0001],
     )
 

@@ -158,3 +158,30 @@ def test_left_hand_is_the_mirror_of_the_right():
         pa, pb = data.site_xpos[model.site(a).id], data.site_xpos[model.site(b).id]
         assert np.allclose(pa * [1, -1, 1], pb, atol=1e-9)
     assert model.body_subtreemass[model.body("l").id] == pytest.approx(LEAP_TOTAL_MASS, rel=0.01)
+
+
+@pytest.mark.parametrize("self_collision", [False, True])
+def test_self_collision_option_touches_only_the_hands_own_links(self_collision):
+    spec = base_spec()
+    arm, hand = add_robot(spec, hand_cfg=HandConfig(self_collision=self_collision))
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    idx = RobotIndex.build(model, arm, hand)
+    hand_bodies = set(idx.link_bodies.tolist())
+    excluded = {
+        frozenset((model.body(hand.ref_bodies[a]).id, model.body(hand.ref_bodies[b]).id))
+        for a, b in (("palm", "if_bs"), ("palm", "th_px"), ("if_bs", "mf_bs"))
+    }
+    rng = np.random.default_rng(3)
+    self_contacts = 0
+    for _ in range(60):
+        data.qpos[:] = 0
+        data.qpos[idx.hand_qpos] = rng.uniform(idx.hand_range[:, 0], idx.hand_range[:, 1])
+        mujoco.mj_forward(model, data)
+        for c in data.contact[: data.ncon]:
+            b1, b2 = model.geom_bodyid[c.geom1], model.geom_bodyid[c.geom2]
+            if b1 in hand_bodies or b2 in hand_bodies:
+                assert b1 in hand_bodies and b2 in hand_bodies, "hand against the arm"
+                assert frozenset((b1, b2)) not in excluded
+                self_contacts += 1
+    assert (self_contacts > 0) == self_collision
