@@ -82,10 +82,19 @@ def entry() -> None:
     import sys
 
     from pipeline.distill.dataset import DatasetError
+    from pipeline.interrupt import Interrupted
     from pipeline.teacher.checkpoint import CheckpointError
 
     try:
         main()
+    except Interrupted as e:  # a long run stopped by a signal, its state saved
+        print(f"pipeline: {e}", file=sys.stderr)
+        sys.exit(e.exit_code)
+    except KeyboardInterrupt:  # a second Ctrl-C, or one outside a resumable loop
+        if os.environ.get("PIPELINE_DEBUG"):
+            raise
+        print("pipeline: interrupted", file=sys.stderr)
+        sys.exit(130)
     except (ValueError, FileExistsError, FileNotFoundError, CheckpointError, DatasetError) as e:
         if os.environ.get("PIPELINE_DEBUG"):
             raise

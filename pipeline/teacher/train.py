@@ -24,6 +24,7 @@ from typing import Any
 
 import torch
 
+from pipeline.interrupt import Interrupted, StopRequests, resume_command
 from pipeline.sim.tasks import DEFAULT_TASK, get_task_class
 from pipeline.teacher.checkpoint import (
     CheckpointError,
@@ -386,7 +387,9 @@ class TeacherRun:
                 while next_eval <= self.step:
                     next_eval += eval_every
 
+        stop = StopRequests()
         try:
+            stop.__enter__()
             if self.step == 0:  # the untrained policy, as the curves' first point
                 rec0: dict[str, Any] = {}
                 maybe_evaluate(rec0)
@@ -434,7 +437,19 @@ class TeacherRun:
                         train_sr=f"{train_sr or 0:.2f}",
                         sps=f"{rec['steps_per_s']:.0f}",
                     )
+                if stop.signum is not None:  # Ctrl-C / SIGTERM: save, then stop
+                    self.save(self.ckpt)
+                    plot_curves(
+                        log.records, self.dir / "learning_curve.png", f"{cfg.task} / {cfg.method}"
+                    )
+                    log.close()
+                    raise Interrupted(
+                        stop.signum,
+                        f"{stop.name}: stopped at step {self.step:,}; checkpoint {self.ckpt}; "
+                        f"resume with: {resume_command()}",
+                    )
         finally:
+            stop.__exit__()
             if bar is not None:
                 bar.close()
             self.sim.close()

@@ -1,6 +1,10 @@
 """The `pipeline teacher` runner: tiny end-to-end runs, outputs, resume, bad input."""
 
 import json
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 import torch
@@ -149,3 +153,36 @@ def test_staggered_starts_spread_the_first_episodes_over_their_phases():
     # After that every copy runs full episodes again.
     assert (sim.steps < horizon).all()
     sim.close()
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_saves_a_checkpoint_and_says_how_to_resume(tmp_path, sig, code):
+    def start(*extra):
+        cmd = [
+            sys.executable, "-m", "pipeline.cli", "teacher", "--task", "box_push",
+            "--num-envs", "4", "--total-steps", "10000000", "--eval-envs", "2", "--threads", "1",
+            "--out", str(tmp_path), "--no-progress", "--ppo.hidden", "32", "32", *extra,
+        ]  # fmt: skip
+        return subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+
+    def iterations() -> int:
+        f = tmp_path / "box_push" / "contact_explorer" / "seed0" / "metrics.jsonl"
+        return sum(1 for _ in f.open()) if f.exists() else 0
+
+    def interrupt(proc, after: int) -> str:
+        deadline = time.time() + 120
+        while iterations() < after and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == code, err
+        assert "Traceback" not in err
+        return err
+
+    err = interrupt(start(), after=3)
+    ckpt = tmp_path / "box_push" / "contact_explorer" / "seed0" / "last.safetensors"
+    assert ckpt.is_file() and "resume with: pipeline teacher" in err and "--resume" in err
+    steps = json.loads((ckpt.parent / "metrics.jsonl").read_text().splitlines()[-1])["step"]
+    err = interrupt(start("--resume"), after=iterations() + 2)  # it continues from there
+    last = json.loads((ckpt.parent / "metrics.jsonl").read_text().splitlines()[-1])["step"]
+    assert last > steps
