@@ -25,6 +25,7 @@ import torch
 
 from pipeline.distill.dataset import STATE_FILE, DatasetError, load_dataset
 from pipeline.distill.student import Student, StudentConfig, load_student, save_student
+from pipeline.interrupt import Interrupted, StopRequests, resume_command
 from pipeline.teacher.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -241,8 +242,16 @@ def train_student(
         bar = tqdm(total=cfg.epochs * steps_per_epoch, initial=start_epoch * steps_per_epoch,
                    unit="batch", dynamic_ncols=True)  # fmt: skip
     t0, samples = time.perf_counter(), 0
+    stop = StopRequests()
     try:
+        stop.__enter__()
         for epoch in range(start_epoch, cfg.epochs):
+            if stop.signum is not None:  # Ctrl-C / SIGTERM: the last epoch is saved
+                done = f"epoch {epoch}" if epoch else "no epoch yet"
+                raise Interrupted(
+                    stop.signum,
+                    f"{stop.name}: stopped after {done} ({last}); resume with: {resume_command()}",
+                )
             model.train()
             perm = train_pairs[rng.permutation(len(train_pairs))][
                 : steps_per_epoch * cfg.batch_size
@@ -287,6 +296,7 @@ def train_student(
                     epoch=epoch + 1, train_l1=f"{rec['train_l1']:.4f}", val_l1=f"{best:.4f}"
                 )
     finally:
+        stop.__exit__()
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - t0
