@@ -24,6 +24,7 @@ from typing import Any
 
 import torch
 
+from pipeline.config import check_finite, check_range, check_writable
 from pipeline.interrupt import Interrupted, StopRequests, resume_command
 from pipeline.sim.tasks import DEFAULT_TASK, get_task_class
 from pipeline.teacher.checkpoint import (
@@ -40,6 +41,9 @@ from pipeline.teacher.explorer import EXPLORE_KEYS, ContactExplorerConfig
 from pipeline.teacher.ppo import PPO, PPOConfig
 
 RECENT = 200  # finished training episodes behind `train_success` and `episode_return`
+# Simulated copies: each holds its own MjData (about 1 MB on the hand tasks with the batch's
+# buffers), so 8192 already needs some 8 GB; more belongs on a GPU simulator.
+MAX_ENVS = 8192
 
 
 @dataclass(frozen=True)
@@ -72,6 +76,25 @@ class TeacherConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     # ContactExplorer settings (its variants too); paper values by default.
     explorer: ContactExplorerConfig = field(default_factory=ContactExplorerConfig)
+
+    def __post_init__(self) -> None:
+        check_finite(self)
+        check_range("num-envs", self.num_envs, 1, MAX_ENVS)
+        check_range("threads", self.threads, 1, 256)
+        check_range("total-steps", self.total_steps, 1)
+        check_range("eval-envs", self.eval_envs, 1, MAX_ENVS)
+        check_range("eval-every", self.eval_every, 0)
+        check_range("checkpoint-seconds", self.checkpoint_seconds, 1)
+        check_range("bonus-weight", self.bonus_weight, 0)
+        p = self.ppo
+        check_range("ppo.lr", p.lr, p.lr_min, p.lr_max)
+        check_range("ppo.lr-min", p.lr_min, 1e-12)
+        check_range("ppo.gamma", p.gamma, 0, 1)
+        check_range("ppo.gae-lambda", p.gae_lambda, 0, 1)
+        check_range("ppo.clip", p.clip, 1e-6)
+        check_range("ppo.rollout-steps", p.rollout_steps, 1)
+        check_range("ppo.epochs", p.epochs, 1)
+        check_range("ppo.minibatches", p.minibatches, 1, self.num_envs * p.rollout_steps)
 
     def run_dir(self) -> Path:
         return Path(self.out) / self.task / self.method / f"seed{self.seed}"
@@ -211,8 +234,7 @@ class TeacherRun:
         get_task_class(cfg.task)  # clear error on a wrong task name before any work
         if cfg.method not in METHODS:
             raise ValueError(f"unknown method {cfg.method!r}; choose from {', '.join(METHODS)}")
-        if cfg.total_steps < 1 or cfg.num_envs < 1:
-            raise ValueError("total_steps and num_envs must be positive")
+        check_writable(cfg.out)  # before any simulation is built
         self.cfg = cfg
         self.dir = cfg.run_dir()
         self.ckpt = self.dir / "last.safetensors"

@@ -186,3 +186,25 @@ def test_a_signal_saves_a_checkpoint_and_says_how_to_resume(tmp_path, sig, code)
     err = interrupt(start("--resume"), after=iterations() + 2)  # it continues from there
     last = json.loads((ckpt.parent / "metrics.jsonl").read_text().splitlines()[-1])["step"]
     assert last > steps
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--ppo.lr", "inf"], r"--ppo\.lr: inf is not a finite number"),
+        (["--bonus-weight", "nan"], "--bonus-weight: nan is not a finite number"),
+        (["--num-envs", "1000000"], r"--num-envs: 1e\+06 is outside \[1, 8192\]"),
+        (["--ppo.gamma", "1.5"], "--ppo.gamma"),
+    ],
+)
+def test_bad_numbers_are_refused_before_any_work(args, message, tmp_path):
+    with pytest.raises(ValueError, match=message):
+        main(["teacher", "--out", str(tmp_path), *args])
+    assert not any(tmp_path.iterdir())
+
+
+def test_an_unwritable_output_is_refused_before_any_work(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(ValueError, match="is not writable"):
+        main(["teacher", "--task", "box_push", "--out", str(blocker / "runs")])
