@@ -77,7 +77,10 @@ def test_rig_cameras_deliver_30hz_frames_stamped_with_capture_time(rig):
     for name, frames in seen.items():
         stamps = np.array([s for s, _ in frames])
         assert 15 <= len(frames) <= 20, name  # 30 Hz for 0.6 s
-        assert np.all(np.diff(stamps) > 0.025)
+        # Capture times fall on the rig's 5 ms physics steps: a frame's interval is 30 or 35 ms,
+        # and under load one slips a step (25 ms) and the next makes it up; never a duplicate.
+        gaps = np.diff(stamps)
+        assert np.all(gaps >= 0.02) and abs(gaps.mean() - 1 / 30) < 0.004, gaps
         delay = np.array([r - s for s, r in frames])
         assert delay.min() >= 0.015 and np.median(delay) < 0.045, delay
     f = cams[0].latest()
