@@ -1,7 +1,8 @@
 """Scripted solutions on the current robot model: how often each reaches its goal.
 
 A change to the robot or a scene is checked against these before anything is trained on it:
-singulation's press-and-drag (success rate over seeded copies) and the scripted approach
+singulation's press-and-drag and retrieval's hook-and-lift from both of its starts (success
+rates over seeded copies) and the scripted approach
 (share of copies whose palmar keypoints touch the target, with the paper's distance and force
 thresholds). Run it on two checkouts to compare robot models: the figures are the same
 commands on the same seeds.
@@ -17,13 +18,14 @@ from pathlib import Path
 import torch
 
 from pipeline.sim.batch import BatchedSim
-from pipeline.sim.scripted import PressAndDrag, approach_actions
+from pipeline.sim.scripted import HookAndLift, PressAndDrag, approach_actions
 
 
-def press_and_drag(num_envs: int, seed: int, threads: int) -> dict[str, float]:
-    sim = BatchedSim("singulation", num_envs=num_envs, seed=seed, threads=threads)
+def solved(task: str, policy_cls, num_envs: int, seed: int, threads: int) -> dict[str, float]:
+    """Success rate of a scripted policy over one episode of seeded copies."""
+    sim = BatchedSim(task, num_envs=num_envs, seed=seed, threads=threads)
     sim.reset()
-    policy = PressAndDrag(sim)
+    policy = policy_cls(sim)
     succeeded = torch.zeros(num_envs, dtype=torch.bool)
     first = torch.full((num_envs,), -1)
     for t in range(sim.cfg.episode_steps):
@@ -63,7 +65,13 @@ def main() -> None:
     args = ap.parse_args()
     rows = {}
     for seed in args.seeds:
-        rows[f"press_and_drag/seed{seed}"] = press_and_drag(args.num_envs, seed, args.threads)
+        rows[f"press_and_drag/seed{seed}"] = solved(
+            "singulation", PressAndDrag, args.num_envs, seed, args.threads
+        )
+        for spec in ("retrieval", "retrieval:start=pre_contact"):
+            rows[f"hook_and_lift/{spec.partition(':')[2] or 'default'}/seed{seed}"] = solved(
+                spec, HookAndLift, args.num_envs, seed, args.threads
+            )
         rows[f"approach/seed{seed}"] = approach(args.num_envs, seed, args.threads)
     for name, r in rows.items():
         print(f"{name:24s} " + "  ".join(f"{k} {v:.3f}" for k, v in r.items()))

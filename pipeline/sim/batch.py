@@ -121,6 +121,7 @@ class BatchedSim:
         self._pool = ThreadPoolExecutor(self.threads - 1) if self.threads > 1 else None
         self._all_ids = list(range(n))
         self._max_qacc = self.cfg.max_qacc
+        self._max_qvel = self.cfg.max_qvel
         self._substeps = self.cfg.substeps
         # Sensors (every per-step read) are computed on the last physics step of a control
         # step only: the earlier ones would be overwritten unread (10-14% of a physics step).
@@ -135,6 +136,7 @@ class BatchedSim:
         self._ctrl_views = [d.ctrl for d in self.datas]
         self._sensordata = [d.sensordata for d in self.datas]
         self._qacc = [d.qacc for d in self.datas]
+        self._qvel = [d.qvel for d in self.datas]
         self._warnings = [d.warning.number for d in self.datas]
         self.controller = self.task.make_controller(base, n)
         self.rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(n)]
@@ -207,6 +209,7 @@ class BatchedSim:
         m, d, rng = self.models[i], self.datas[i], self.rngs[i]
         if self.dr:
             self.size_scale[i] = self.task.randomize_copy(self.task.model, m, rng)
+        self.task.setup_copy(self.task.model, m, rng, self.dr)
         self.goal[i] = self.task.reset_copy(m, d, rng)
         self.controller.reset_copy(i, d)
         for w in _HEALTH_WARNINGS:
@@ -242,7 +245,13 @@ class BatchedSim:
         mujoco.mj_step(m, d)
         w = self._warnings[i]  # MuJoCo flags (and resets) NaN/huge qpos, qvel, qacc itself
         # `not (x <= limit)` is also true for NaN.
-        if w[_BADQPOS] or w[_BADQVEL] or w[_BADQACC] or not _norm(self._qacc[i]) <= self._max_qacc:
+        if (
+            w[_BADQPOS]
+            or w[_BADQVEL]
+            or w[_BADQACC]
+            or not _norm(self._qacc[i]) <= self._max_qacc
+            or not _norm(self._qvel[i]) <= self._max_qvel
+        ):
             self._unstable[i] = True
         else:
             self._read(i)

@@ -36,7 +36,7 @@ EXPLORE_READS = (
     "obstacles",
 )
 CONTACT_READS = ("target_contact", "tactile")
-STEPS = {"box_push": 40, "singulation": 40, "retrieval": 30}
+STEPS = {"box_push": 40, "singulation": 40, "retrieval": 45}  # retrieval: through the lift
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "tests" / "sim" / "reference"
 
 
@@ -58,36 +58,6 @@ def _box_push_policy(sim: BatchedSim) -> Callable[[], torch.Tensor]:
     return act
 
 
-def _descend_policy(sim: BatchedSim, keypoint: str) -> Callable[[], torch.Tensor]:
-    """The middle fingertip over the target's centre, then down onto it, pressing.
-
-    Index and ring curl out of the way: spread flat, the three fingertips span about 11 cm and
-    rest on the rim of a 9 cm box.
-    """
-    task = sim.task
-    kp = task.hand_names.keypoint_sites.index(keypoint)
-    half = float(np.max(task.target_shape.size)) / 2
-    cfg = task.cfg.action
-    hand = torch.zeros(16, dtype=torch.float64)
-    hand[[1, 9]] = 1.4  # MCP flexion of index and ring (motor order)
-
-    def act() -> torch.Tensor:
-        ex = sim.explore
-        tip = ex["keypoints"][:, kp].double()
-        obj = ex["object_pose"][:, :3].double()
-        above = obj + torch.tensor([0.0, 0.0, half + 0.05], dtype=torch.float64)
-        lined_up = (tip[:, :2] - obj[:, :2]).norm(dim=1) < 0.01
-        press = obj + torch.tensor([0.0, 0.0, half - 0.01], dtype=torch.float64)
-        target = torch.where(lined_up[:, None], press, above)
-        out = torch.zeros(sim.num_envs, task.action_dim, dtype=torch.float64)
-        out[:, :3] = (0.6 * (target - tip) / cfg.pos_scale).clamp(-1, 1)
-        hand_now = sim._obs["reads"]["hand_q"].double()
-        out[:, 6:] = ((hand - hand_now) / cfg.hand_scale).clamp(-1, 1)
-        return out.float()
-
-    return act
-
-
 def scripted_policy(sim: BatchedSim) -> Callable[[], torch.Tensor]:
     """The contact-making policy a task's reference trajectory is recorded with."""
     name = sim.task.name
@@ -98,7 +68,9 @@ def scripted_policy(sim: BatchedSim) -> Callable[[], torch.Tensor]:
 
         return PressAndDrag(sim)
     if name == "retrieval":
-        return _descend_policy(sim, "rh_middle_distal_kp")
+        from pipeline.sim.scripted import HookAndLift
+
+        return HookAndLift(sim)
     raise KeyError(f"no reference policy for task {name!r}")
 
 

@@ -1,15 +1,18 @@
-"""A scripted approach for the hand tasks: bring a palmar keypoint onto the target's surface.
+"""Scripted policies for the hand tasks: they show that a scene can be solved by this robot.
 
-Not a policy worth learning from: it shows a new user the robot touching the target, and the
-tests use it to check that contacts register with the paper's distance and force thresholds.
+`approach_actions` brings a palmar keypoint onto the target's surface (the tests use it to check
+that contacts register with the paper's distance and force thresholds); `PressAndDrag` solves
+singulation and `HookAndLift` solves retrieval. None is a policy worth learning from.
 """
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import torch
 
 from pipeline.sim.batch import BatchedSim
+from pipeline.sim.ik import mat_to_rotvec
 from pipeline.sim.tasks.singulation import Singulation
 
 
@@ -119,4 +122,132 @@ class PressAndDrag:
                 target = kps[i] + np.array([-0.03, 0.0, -self.press])
             acts[i, :3] = np.clip(self.gain * (target - kps[i]) / cfg.pos_scale, -1, 1)
             acts[i, 6:] = np.clip((self.hand - hand_now[i]) / cfg.hand_scale, -1, 1)
+        return torch.as_tensor(acts, dtype=torch.float32)
+
+
+class HookAndLift:
+    """A scripted retrieval solution: hook the far face, lift the object up the exit wall, pinch it.
+
+    It shows that the authors' retrieval scene is solvable with this robot (a test keeps it so;
+    about 45% of seeded copies succeed within the 10 s episode). The hand keeps the default
+    start's orientation (palm down, fingers towards the far wall) with index and ring tucked in
+    and the middle finger pointing straight down (`HOOK_HAND`). Per copy, in phases:
+    0. the middle fingertip over the top face's far edge;  1. down onto it, pressing;
+    2. drag the object onto the exit wall (this opens a 4 cm gap behind it, room for a finger);
+    3.-6. back off, up, over the gap and down it, the pad towards the far face;
+    7.-8. press the object onto the (slippery) exit wall and lift: the pad's friction carries it;
+    9. once it is 5 cm up, close the thumb on the near face above the rim, still lifting;
+    10. straight up until it clears the rim;  11. carry its centre to the goal and hold it.
+    A copy that loses the object goes back to phase 3. Positions are the middle pad's, read
+    through the flange (the finger is soft: its own keypoint sways as it presses).
+    """
+
+    PRESS = 0.02  # m past the far face the pad is driven: the pressing (and so friction) force
+    THUMB = np.array([1.92, 0.36, -0.76, 1.56])  # thumb pad on the near face, beside the middle
+    SQUEEZE = 0.3  # rad past contact for the middle finger's MCP once pinching
+
+    def __init__(self, sim: BatchedSim, gain: float = 0.6, rot_gain: float = 0.5):
+        from pipeline.sim.tasks.retrieval import DEFAULT_ARM_Q, HOOK_HAND, HOOK_KEYPOINT, Retrieval
+
+        task = sim.task
+        if not isinstance(task, Retrieval):
+            raise TypeError(f"hook-and-lift is written for retrieval, not {task.name}")
+        self.sim, self.task, self.gain, self.rot_gain = sim, task, gain, rot_gain
+        n = sim.num_envs
+        self.phase = np.zeros(n, dtype=int)
+        self.count = np.zeros(n, dtype=int)
+        self.half = np.asarray(task.cfg.object_size) / 2
+        self.hook = np.array(HOOK_HAND)
+        self.open = self.hook.copy()
+        self.open[12:] = (0.3, 0.0, 0.0, 0.0)  # thumb out of the way while the hand goes in
+        self.ready = self.hook[12:].copy()
+        # Pinch: the thumb closes past its contact pose by as much again as it moved.
+        self.pinch = self.THUMB + (self.THUMB - self.ready)
+        # The middle pad in the flange frame and the flange orientation, at the default start.
+        model = task.model
+        data = mujoco.MjData(model)
+        data.qpos[task.robot.arm_qpos] = DEFAULT_ARM_Q
+        data.qpos[task.robot.hand_qpos] = self.hook
+        mujoco.mj_kinematics(model, data)
+        s = task.robot.flange_site
+        self.rot = data.site_xmat[s].reshape(3, 3).copy()
+        kp = model.site(HOOK_KEYPOINT).id
+        self.pad_in_flange = self.rot.T @ (data.site_xpos[kp] - data.site_xpos[s])
+
+    def _targets(self, i: int, pad: np.ndarray, obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Copy i's pad target (3,) and hand joint targets (16,); advances its phase."""
+        c = self.task.cfg
+        ph, k = self.phase[i], self.count[i]
+        hand = self.open.copy() if ph < 5 else self.hook.copy()
+        far, top, y = obj[0] + self.half[0], obj[2] + self.half[2], obj[1]
+        rest = c.floor_top + self.half[2]  # the object's centre height standing on the floor
+        rim, nxt = c.rim, ph
+        if ph == 0:
+            target = np.array([far - 0.01, y, rim + 0.03])
+            nxt = 1 if np.linalg.norm(pad - target) < 0.01 else 0
+        elif ph == 1:
+            target = np.array([far - 0.01, y, top - 0.008])
+            nxt = 2 if k > 4 else 1
+        elif ph == 2:
+            target = np.array([pad[0] - 0.03, y, top - 0.008])
+            nxt = 3 if obj[0] < c.box_center[0] - 0.017 or k > 10 else 2
+        elif ph == 3:
+            target = np.array([far + 0.012, y, pad[2] + 0.005])
+            nxt = 4 if k >= 2 else 3
+        elif ph == 4:
+            target = np.array([far + 0.012, y, rim + 0.025])
+            nxt = 5 if pad[2] > rim + 0.018 else 4
+        elif ph == 5:
+            target = np.array([far + 0.007, y, rim + 0.025])
+            nxt = 6 if abs(pad[0] - target[0]) < 0.004 else 5
+        elif ph == 6:
+            target = np.array([far + 0.007, y, rim - 0.07])
+            nxt = 7 if pad[2] < rim - 0.06 or k > 10 else 6
+        elif ph == 7:
+            target = np.array([far - self.PRESS, y, pad[2]])
+            nxt = 8 if k > 3 else 7
+        elif ph == 8:
+            target = np.array([far - self.PRESS, y, pad[2] + 0.03])
+            if obj[2] > rest + 0.05:
+                nxt = 9
+            elif obj[2] < rest + 0.004 and k > 6:
+                nxt = 3  # it slipped off: try again
+        else:
+            hand[5] += self.SQUEEZE
+            hand[12:] = self.pinch
+            if ph == 9:
+                target = np.array([far - self.PRESS, y, pad[2] + 0.012])
+                nxt = 10 if k > 8 else 9
+            elif ph == 10:
+                target = np.array([pad[0], y, pad[2] + 0.03])
+                if obj[2] - self.half[2] > rim + 0.03:
+                    nxt = 11
+                elif obj[2] < rest + 0.01:
+                    nxt = 3  # dropped it
+            else:
+                target = pad + (np.array(c.goal) - obj)
+        if nxt != ph:
+            self.phase[i], self.count[i] = nxt, 0
+        return target, hand
+
+    def __call__(self) -> torch.Tensor:
+        sim, task = self.sim, self.task
+        cfg = task.cfg.action
+        restarted = sim.steps.numpy() == 0
+        self.phase[restarted], self.count[restarted] = 0, 0
+        self.count += 1
+        reads = sim._obs["reads"]
+        obj = sim.explore["object_pose"].double().numpy()[:, :3]
+        mat = np.swapaxes(reads["flange_axes"].double().numpy(), 1, 2)
+        pad = reads["flange_pos"].double().numpy() + mat @ self.pad_in_flange
+        hand_now = sim.controller.ctrl[:, task.robot.hand_act]
+        acts = np.zeros((sim.num_envs, task.action_dim))
+        for i in range(sim.num_envs):
+            gain = 1.0 if self.phase[i] == 0 else self.gain  # free space: full speed
+            target, hand = self._targets(i, pad[i], obj[i])
+            acts[i, :3] = np.clip(gain * (target - pad[i]) / cfg.pos_scale, -1, 1)
+            err = mat_to_rotvec(self.rot @ mat[i].T)
+            acts[i, 3:6] = np.clip(self.rot_gain * err / cfg.rot_scale, -1, 1)
+            # Joint targets relative to the commanded ones (the measured joints lag and sag).
+            acts[i, 6:] = np.clip((hand - hand_now[i]) / cfg.hand_scale, -1, 1)
         return torch.as_tensor(acts, dtype=torch.float32)

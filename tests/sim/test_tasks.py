@@ -295,8 +295,16 @@ def test_box_push_starts_need_the_same_face_of_the_box():
 
 
 def _contact_reads_from_mjdata(task, model, data):
-    """Reference: the contact reads computed from MjData's contact list, one contact at a time."""
+    """Reference: the contact reads computed from MjData's contact list, one contact at a time.
+
+    As the sensors do, a keypoint body's force is that of its CONTACT_SLOTS strongest contacts
+    with the target (a box finger link on a box face can make 8; the weaker ones only ever add
+    to a force that is already far past the contact threshold).
+    """
+    from pipeline.sim.tasks.base import CONTACT_SLOTS
+
     kp_force = np.zeros(task.num_keypoints)
+    per_body: dict[int, list[tuple[float, np.ndarray]]] = {}
     groups = np.zeros(len(task.contact_groups))
     links = task.tactile_geom_links(model)
     tactile = np.zeros(0 if links is None else int(links.max()) + 1)
@@ -315,10 +323,15 @@ def _contact_reads_from_mjdata(task, model, data):
         if (g1 in target) == (g2 in target):
             continue
         other = g2 if g1 in target else g1
-        kps = np.flatnonzero(task.kp_bodies == model.geom_bodyid[other])
-        if len(kps):
-            d = data.site_xpos[task.kp_sites[kps]] - data.contact.pos[c]
-            kp_force[kps[np.argmin((d * d).sum(1))]] += np.linalg.norm(f6[:3])
+        body = int(model.geom_bodyid[other])
+        per_body.setdefault(body, []).append((np.linalg.norm(f6[:3]), data.contact.pos[c].copy()))
+    for body, contacts in per_body.items():
+        kps = np.flatnonzero(task.kp_bodies == body)
+        if not len(kps):
+            continue
+        for f, pos in sorted(contacts, key=lambda fc: -fc[0])[:CONTACT_SLOTS]:
+            d = data.site_xpos[task.kp_sites[kps]] - pos
+            kp_force[kps[np.argmin((d * d).sum(1))]] += f
     return kp_force, groups, tactile
 
 

@@ -96,6 +96,10 @@ class TaskConfig:
     # Physics health: a copy whose joint accelerations (norm of qacc) exceed this is reset and
     # counted, as is one where MuJoCo flagged (and reset) a NaN or huge qpos, qvel or qacc.
     max_qacc: float = 1e6
+    # ... or whose velocities (norm of qvel) exceed this: an object squeezed between a stiff arm
+    # and a wall can leave at hundreds of m/s within one physics step and then fly on with
+    # ordinary accelerations (scripted and random rollouts stay below 40).
+    max_qvel: float = 500.0
     dr: DomainRandomization = field(default_factory=DomainRandomization)
 
     def __post_init__(self) -> None:
@@ -529,6 +533,17 @@ class Task(ABC):
         model.actuator_gainprm[:, 0] = base.actuator_gainprm[:, 0] * k
         model.actuator_biasprm[:, 1] = base.actuator_biasprm[:, 1] * k
         return s
+
+    def setup_copy(
+        self,
+        base: mujoco.MjModel,
+        model: mujoco.MjModel,
+        rng: np.random.Generator,
+        randomized: bool,
+    ) -> None:
+        """Hook, run at every reset after any domain randomisation: changes to one copy's model
+        that belong to the task itself (retrieval's object mass). `randomized`: whether
+        `randomize_copy` just rewrote the copy's model from `base`."""
 
     # ----- batch (torch) ------------------------------------------------------------------
     @abstractmethod

@@ -41,7 +41,11 @@ class HandArmConfig(TaskConfig):
     # Initial flange pose: position (m, world) and a downward-pointing hand rotated by yaw.
     start_pos: tuple[float, float, float] = (0.40, 0.0, 0.40)
     start_noise: float = 0.02  # m, uniform noise on the start position per axis
-    hand_open: tuple[float, ...] = (0.0,) * 16  # initial hand joint targets
+    # Start from these arm joints instead (xArm7 convention, rad), with `start_joint_noise`.
+    start_arm_q: tuple[float, ...] | None = None
+    hand_open: tuple[float, ...] = (0.0,) * 16  # initial hand joint targets (motor order)
+    start_joint_noise: float = 0.0  # rad, uniform noise on the start joints (hand, and arm
+    # joints when `start_arm_q` is set), clipped to the joints' ranges
     fall_height: float = -0.05  # target below this z (m) ends the episode
 
 
@@ -89,12 +93,27 @@ class HandArmTask(Task):
         super()._resolve(model)
         self._start_q = self._solve_start(model)
 
+    def start_pose(self, model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+        """Flange position (3,) and orientation (3, 3) of the IK start (once, at build):
+        `start_pos`, pointing down with the palm facing +x. Tasks may override it."""
+        return np.array(self.cfg.start_pos, dtype=float), DOWN
+
+    def start_seed(self) -> np.ndarray:
+        """Arm joints the start's IK begins from (it picks the arm's configuration)."""
+        return np.array(XARM7_HOME)
+
     def _solve_start(self, model: mujoco.MjModel) -> np.ndarray:
-        """Arm joints that put the flange at the start pose, pointing down (solved once)."""
+        """Arm joints of the start: `start_arm_q`, or IK onto `start_pose` (solved once)."""
         self.ik = DiffIK(model, self.robot, self.cfg.ik)
-        q, err = self.ik.solve(np.array(XARM7_HOME), np.array(self.cfg.start_pos), DOWN)
+        if self.cfg.start_arm_q is not None:
+            q = np.array(self.cfg.start_arm_q, dtype=float)
+            if q.shape != (len(self.robot.arm_joints),):
+                raise ValueError(f"{self.name}: start_arm_q needs one value per arm joint")
+            return q
+        self._start_pos, self._start_rot = self.start_pose(model)
+        q, err = self.ik.solve(self.start_seed(), self._start_pos, self._start_rot)
         if np.linalg.norm(err[:3]) > 1e-3:
-            raise ValueError(f"{self.name}: start_pos {self.cfg.start_pos} is not reachable")
+            raise ValueError(f"{self.name}: start position {self._start_pos} is not reachable")
         return q
 
     def velocity_bodies(self) -> list[str]:
@@ -114,16 +133,26 @@ class HandArmTask(Task):
         return ArmHandController(model, self.robot, n, self.cfg.action)
 
     def reset_robot(self, model: mujoco.MjModel, data: mujoco.MjData, rng) -> None:
-        """Robot at the start pose (with position noise solved by IK), hand open, at rest."""
-        idx = self.robot
-        noise = rng.uniform(-self.cfg.start_noise, self.cfg.start_noise, 3)
-        target = np.array(self.cfg.start_pos) + noise
-        # The IK's scratch data is shared by the copies: solve under a lock.
-        with self._ik_lock:
-            q, _ = self.ik.solve(self._start_q, target, DOWN, iters=50)
+        """Robot at the start pose (with position noise solved by IK), hand open, at rest.
+
+        With `start_arm_q` the arm starts from those joints instead, each with uniform noise.
+        """
+        idx, cfg = self.robot, self.cfg
+        jn = cfg.start_joint_noise
+        if cfg.start_arm_q is not None:
+            q = self._start_q + rng.uniform(-jn, jn, len(self._start_q))
+            lo, hi = self.model.jnt_range[idx.arm_joints].T
+            q = np.clip(q, lo, hi)
+        else:
+            noise = rng.uniform(-cfg.start_noise, cfg.start_noise, 3)
+            target = self._start_pos + noise
+            # The IK's scratch data is shared by the copies: solve under a lock.
+            with self._ik_lock:
+                q, _ = self.ik.solve(self._start_q, target, self._start_rot, iters=50)
         data.qpos[idx.arm_qpos] = q
         data.ctrl[idx.arm_act] = q
-        hand = np.clip(np.array(self.cfg.hand_open), idx.hand_range[:, 0], idx.hand_range[:, 1])
+        hand = np.array(cfg.hand_open) + (rng.uniform(-jn, jn, 16) if jn > 0 else 0.0)
+        hand = np.clip(hand, idx.hand_range[:, 0], idx.hand_range[:, 1])
         data.qpos[idx.hand_qpos] = hand
         data.ctrl[idx.hand_act] = hand
 
