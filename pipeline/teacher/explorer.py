@@ -37,9 +37,10 @@ class ContactExplorerConfig:
     # delta (m) of the energy kernel; None: the task's (0.03 m on the hand tasks, as in the
     # authors' code; the paper gives none).
     kernel_scale: float | None = None
-    # The ray-box occlusion mask: tested once per region centre and applied to the region's
-    # points (default: 30x cheaper, within the cost budget on 2 cores), per surface point (the
-    # paper's, exact), or off.
+    # The ray-box occlusion mask: once per region centre and applied to the region's points
+    # (default: within the cost budget on 2 cores, but on the authors' retrieval scene more
+    # than 1% off the exact value in a third of the finger-steps that matter), per surface
+    # point (the paper's, exact; 3-5x the cost: benchmarks/occlusion_modes.py), or off.
     occlusion: Literal["region", "point", "off"] = "region"
     occlusion_skip: float = 1e-4  # terms below this fraction of a finger's energy skip the test
     # Progress shaping's running maximum. Paper: one per episode; authors' code: one per (copy,
@@ -230,6 +231,14 @@ class ContactExplorer(Bonus):
         )
         self.register_buffer("_rhs_kn", -nrm.T.contiguous(), persistent=False)
         self.register_buffer("_centers0", (onehot.T @ pts) / self._region_size, persistent=False)
+        # Corners of each region's bounding box (K, 8, 3): the occlusion test clears a whole
+        # region against a box when all of them are beyond one of the box's face planes.
+        lo = torch.stack([pts[ctx.surface_regions == r].amin(0) for r in range(k)])
+        hi = torch.stack([pts[ctx.surface_regions == r].amax(0) for r in range(k)])
+        corner = torch.tensor([[i, j, m] for i in (0, 1) for j in (0, 1) for m in (0, 1)])
+        self.register_buffer(
+            "_region_corners0", lo[:, None] + corner * (hi - lo)[:, None], persistent=False
+        )
         self.hash = (
             StateHash(
                 2 * 3 * len(idx), cfg.hash, seed=seed, min_std=cfg.hash.min_std_fraction * size
@@ -339,7 +348,13 @@ class ContactExplorer(Bonus):
         e = w_obj.mul_(w_kp).mul_(dist.mul_(rate).exp_()).reshape(n, f, -1)  # (N, F, M)
         occlusion = self.cfg.occlusion if obstacles is not None and obstacles.shape[1] else "off"
         if occlusion == "point":
-            e = self._mask_occluded(e, kp, self.points0[None] * sc, obstacles)
+            e = self._mask_occluded(
+                e,
+                kp,
+                self.points0[None] * sc,
+                obstacles,
+                groups=self._region_corners0 * sc[..., None],
+            )
         # g(C[s, f, xi(m)]) is constant over a region: sum the energy per region first.
         per_region = (e.reshape(n * f, -1) @ self._region_onehot).reshape(n, f, -1)  # (N,F,K)
         if occlusion == "region":
@@ -350,32 +365,80 @@ class ContactExplorer(Bonus):
     def kernel_scale(self) -> float:
         return self.cfg.kernel_scale or self.ctx.kernel_scale
 
-    def _mask_occluded(self, w, kp, ends, obstacles) -> torch.Tensor:
+    def _mask_occluded(self, w, kp, ends, obstacles, groups=None) -> torch.Tensor:
         """w (N, F, Q) with the terms whose segment keypoint[n, f] -> ends[n, q] crosses an
         obstacle box set to zero.
 
         Only terms above `occlusion_skip` of their finger's total are ray-tested: the others
         change Phi_f by less than Q times that fraction whether blocked or not, and skipping
-        them is most of the saving (a hand far from most regions).
+        them is most of the saving (a hand far from most regions). With `groups` ((N, K, 8, 3)
+        or (1, K, 8, 3): corners of a box around the ends of each surface region), a region is
+        cleared against a box at once when the keypoint and all its corners lie beyond one face
+        plane of the box (plane included): no segment between them enters the box, so this
+        changes nothing. On retrieval that leaves about one (term, box) pair in ten: a hand
+        above the object is outside every wall's inner plane, and of the floor only the regions
+        on the object's bottom face remain.
         """
         live = w > self.cfg.occlusion_skip * w.sum(-1, keepdim=True)
         ni, fi, qi = torch.nonzero(live, as_tuple=True)
         if len(ni) == 0:
             return w
-        # Each end in every box frame once per copy, then one gather per tested term.
         n, f, q = w.shape
         b = obstacles.shape[1]
         if ends.shape[0] != n:
             ends = ends.expand(n, -1, -1)
-        o = points_in_box_frames(kp, obstacles).reshape(n * f, b, 3)
-        e = points_in_box_frames(ends.contiguous(), obstacles).reshape(n * q, b, 3)
-        hit = slab_hits(
-            o.index_select(0, ni * f + fi),
-            e.index_select(0, ni * q + qi),
-            obstacles[..., 3:6].contiguous().index_select(0, ni),
-        )
+        half = obstacles[..., 3:6]  # (N, B, 3)
+        if groups is None:  # every end its own group
+            k, group_of = q, None
+            group_pts = ends[:, :, None]
+        else:
+            k = groups.shape[1]
+            group_of = self.regions
+            group_pts = groups.expand(n, -1, -1, -1)
+        bit = torch.tensor([1, 4, 16], dtype=torch.uint8)
+
+        def sides(p: torch.Tensor) -> torch.Tensor:
+            """(N, P, B) six bits per point (N, P, 3) and box: beyond its +x, ..., -z plane."""
+            local = points_in_box_frames(p.contiguous(), obstacles)
+            h = half[:, None]
+            above = (local >= h).to(torch.uint8) * bit
+            below = (local <= -h).to(torch.uint8) * (bit * 2)
+            return (above + below).sum(-1, dtype=torch.uint8)
+
+        c = group_pts.shape[2]
+        corner_sides = sides(group_pts.reshape(n, k * c, 3)).reshape(n, k, c, b)
+        apart = corner_sides[:, :, 0]
+        for j in range(1, c):
+            apart = apart & corner_sides[:, :, j]  # (N, K, B): planes the whole group is beyond
+        may_block = (sides(kp)[:, :, None] & apart[:, None]) == 0  # (N, F, K, B)
+        group = qi if group_of is None else group_of.index_select(0, qi)
+        pair = may_block.reshape(n * f * k, b).index_select(0, (ni * f + fi) * k + group)
+        ti, bi = torch.nonzero(pair, as_tuple=True)  # the (term, box) pairs to slab-test
+        if len(ti) == 0:
+            return w
+        # Flat gathers (one index each: far cheaper on a CPU than two-tensor indexing), then
+        # both ends in the pair's box frame, R^T (p - c) in row form (p - c) R, spelt out.
+        nb = ni.index_select(0, ti)
+        box = obstacles.reshape(n * b, -1).index_select(0, nb * b + bi)  # (P, 15)
+        start = kp.reshape(n * f, 3).index_select(0, nb * f + fi.index_select(0, ti))
+        end = ends.reshape(n * q, 3).index_select(0, nb * q + qi.index_select(0, ti))
+
+        def local(p: torch.Tensor) -> torch.Tensor:
+            d = p - box[:, :3]
+            r = box[:, 6:15]
+            return torch.stack(
+                [
+                    d[:, 0] * r[:, j] + d[:, 1] * r[:, 3 + j] + d[:, 2] * r[:, 6 + j]
+                    for j in range(3)
+                ],
+                dim=1,
+            )
+
+        hit = slab_hits(local(start)[:, None], local(end)[:, None], box[:, None, 3:6])
+        blocked = torch.zeros(len(ni), dtype=torch.bool)
+        blocked[ti[hit]] = True
         w = w.clone()
-        w[ni[hit], fi[hit], qi[hit]] = 0.0
+        w.view(-1)[((ni * f + fi) * q + qi)[blocked]] = 0.0
         return w
 
     @staticmethod

@@ -16,6 +16,7 @@ from pipeline.teacher.explorer import (
     ExploreContext,
     points_in_box_frames,
     segments_hit_boxes,
+    slab_hits,
     to_box_frames,
 )
 from pipeline.teacher.state_hash import StateHash, StateHashConfig
@@ -367,3 +368,34 @@ def test_hash_buffer_keeps_the_newest_states_of_a_batch_larger_than_itself():
     h.observe(torch.arange(10.0, 17.0)[:, None].expand(7, 2))
     assert sorted(h.buffer[:, 0].tolist()) == [13.0, 14.0, 15.0, 16.0]
     assert int(h.buffer_len) == 4
+
+
+def test_point_occlusion_culling_changes_no_term_on_the_retrieval_scene():
+    """The per-point mask clears whole regions against a box by separating planes before any
+    ray test; on the authors' retrieval box (walls and floor hugging the object) and keypoints
+    all around it, the result must equal a slab test of every (keypoint, point, box)."""
+    with BatchedSim("retrieval", num_envs=6, seed=0, threads=1) as sim:
+        ex = sim.reset().explore
+        ctx = explore_context(sim)
+    ce = ContactExplorer(ctx, ContactExplorerConfig(occlusion="point", occlusion_skip=0.0))
+    local = ce.to_object_frame(ex)
+    boxes = local["obstacles"]  # (N, 5, 15) floor and walls, object frame
+    gen = torch.Generator().manual_seed(0)
+    n, f = 6, 4
+    # Keypoints above, beside, inside the gaps of and under the rim of the box.
+    kp = (torch.rand(n, f, 3, generator=gen) - 0.5) * torch.tensor([0.3, 0.3, 0.4])
+    kp[:, 0] = torch.tensor([0.04, 0.0, 0.02])  # in the far gap, level with the rim
+    ends = ce.points0[None].expand(n, -1, -1)
+    w = torch.rand(n, f, ends.shape[1], generator=gen) + 0.1
+    got = ce._mask_occluded(w, kp, ends, boxes, groups=ce._region_corners0[None])
+    o = to_box_frames(kp.reshape(n, f, 3), boxes)  # (N, B, F, 3)
+    e = to_box_frames(ends, boxes)  # (N, B, Q, 3)
+    half = boxes[..., 3:6]
+    hit = slab_hits(
+        o.permute(0, 2, 1, 3)[:, :, None].expand(-1, -1, e.shape[2], -1, -1),
+        e.permute(0, 2, 1, 3)[:, None].expand(-1, f, -1, -1, -1),
+        half[:, None, None].expand(-1, f, e.shape[2], -1, -1),
+    )  # (N, F, Q)
+    want = torch.where(hit, 0.0, w)
+    assert torch.equal(got, want)
+    assert 0.05 < hit.float().mean() < 0.95  # the case tests something both ways
