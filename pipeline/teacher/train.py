@@ -5,6 +5,8 @@ Writes under <out>/<task>/<method>/seed<k>/:
     metrics.jsonl        one record per PPO iteration (evaluations included)
     tb/                  the same scalars as TensorBoard events
     learning_curve.png   evaluation and training success, return and bonus terms
+    coverage.png         ContactExplorer's counter on the object per finger, cluster use and
+                         contact rates (at every evaluation)
     last.safetensors     policy, normalisers, optimiser, bonus state (atomic, resumable)
     best.safetensors     the policy of the best evaluation (policy and normalisers only: ~2 MB,
                          what collection and evaluation load; small enough to commit)
@@ -325,6 +327,30 @@ class TeacherRun:
         self.best = float(meta["best"])
         self.wall_before = float(meta.get("wall_s", 0.0))  # runs before this process
 
+    def plot_coverage(self, records: list[dict]) -> Path | None:
+        """coverage.png in the run folder: the explorer's counter on the object's surface for
+        its most visited clusters, per finger, with cluster use and contact rates over
+        training (ContactExplorer and its ablations; other methods have no counter)."""
+        from pipeline.sim.robot import FINGERS
+        from pipeline.teacher.coverage_plot import plot_coverage
+        from pipeline.teacher.explorer import ContactExplorer
+
+        if not isinstance(self.bonus, ContactExplorer):
+            return None
+        counts = self.bonus.counts
+
+        n_f = counts.shape[1]
+        names = list(FINGERS) if n_f == len(FINGERS) else None
+        return plot_coverage(
+            counts,
+            self.sim.surface_points,
+            self.sim.surface_regions,
+            records,
+            self.dir / "coverage.png",
+            f"{self.cfg.task} / {self.cfg.method}: coverage at step {self.step:,}",
+            finger_names=names,
+        )
+
     # ----- training ---------------------------------------------------------------------------
     def rollout(self, obs: torch.Tensor, tally: dict) -> torch.Tensor:
         """Fill the PPO buffer; returns the observation after the last step.
@@ -452,6 +478,8 @@ class TeacherRun:
                         log.records, self.dir / "learning_curve.png", f"{cfg.task} / {cfg.method}"
                     )
                     last_ckpt = now
+                if "eval_success" in rec:
+                    self.plot_coverage(log.records)
                 if bar is not None:
                     bar.update(per_iter)
                     bar.set_postfix(
@@ -511,6 +539,8 @@ def run_teacher(cfg: TeacherConfig) -> dict[str, Any]:
     print(f"  checkpoint  {d / 'last.safetensors'}  (best: {d / 'best.safetensors'})")
     print(f"  metrics     {d / 'metrics.jsonl'}  (TensorBoard: {d / 'tb'})")
     print(f"  curve       {d / 'learning_curve.png'}")
+    if (d / "coverage.png").exists():
+        print(f"  coverage    {d / 'coverage.png'}  (the explorer's counter on the object)")
     return summary
 
 

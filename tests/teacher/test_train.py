@@ -34,7 +34,9 @@ def test_cli_teacher_runs_end_to_end(tmp_path, capsys):
         ]
     )  # fmt: skip
     d = tmp_path / "box_push" / "contact_explorer" / "seed0"
-    for name in ("last.safetensors", "best.safetensors", "learning_curve.png", "summary.json"):
+    for name in (
+        "last.safetensors", "best.safetensors", "learning_curve.png", "coverage.png", "summary.json"
+    ):  # fmt: skip
         assert (d / name).is_file(), name
     assert any((d / "tb").iterdir())
     recs = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
@@ -42,6 +44,7 @@ def test_cli_teacher_runs_end_to_end(tmp_path, capsys):
     assert "bonus/contact_reward" in recs[1] and "bonus_update/coverage" in recs[1]
     out = capsys.readouterr().out
     assert "best success" in out and str(d / "learning_curve.png") in out
+    assert str(d / "coverage.png") in out
     summary = json.loads((d / "summary.json").read_text())
     assert summary["steps"] == 128 and [s for s, _ in summary["evals"]] == [0, 64, 128]
     # best.safetensors holds the policy only (what collection loads), last everything.
@@ -208,3 +211,25 @@ def test_an_unwritable_output_is_refused_before_any_work(tmp_path):
     blocker.write_text("not a folder")
     with pytest.raises(ValueError, match="is not writable"):
         main(["teacher", "--task", "box_push", "--out", str(blocker / "runs")])
+
+
+def test_coverage_picture_colours_touched_regions_and_names_the_fingers(tmp_path):
+    import matplotlib.image
+
+    from pipeline.teacher.coverage_plot import plot_coverage, top_clusters
+
+    counts = torch.zeros(4, 2, 3)
+    counts[2, 0, 1] = 50.0  # cluster 2: finger 0 touched region 1 often
+    counts[1, 1, 0] = 3.0
+    assert top_clusters(counts, 3) == [2, 1]  # clusters without contacts are left out
+    assert top_clusters(torch.zeros(4, 2, 3), 3) == [0]  # nothing touched: still one row
+    gen = torch.Generator().manual_seed(0)
+    points = torch.rand(60, 3, generator=gen)
+    regions = torch.arange(60) % 3
+    records = [
+        {"step": s, "bonus_update/clusters_in_use": 2.0, "bonus_update/contact_rate_finger0": 0.1}
+        for s in (10, 20)
+    ]
+    path = plot_coverage(counts, points, regions, records, tmp_path / "c.png", "t", ["a", "b"])
+    image = matplotlib.image.imread(path)
+    assert image.shape[0] > 200 and image.shape[1] > 200 and not (tmp_path / "c.tmp.png").exists()
