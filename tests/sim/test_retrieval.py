@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -124,4 +125,28 @@ def test_an_object_flung_out_of_the_scene_counts_as_unstable():
     res = sim.step(zero)
     assert res.info["unstable_resets"] == 1 and res.truncated.tolist() == [True, False]
     assert sim.step(zero).info["unstable_resets"] == 0
+    sim.close()
+
+
+def test_the_arm_pressing_on_the_scene_ends_the_episode():
+    # Theirs: the arm (not the hand) touching anything with more than 1 N terminates.
+    sim = BatchedSim("retrieval", num_envs=2, seed=0, threads=1)
+    sim.reset()
+    task, m = sim.task, sim.task.model
+    watched = [s for s in task._contact_plan if "arm" in s]
+    assert [s["objname"] for s in watched] == ["xarm_link5", "xarm_link6", "xarm_link7"]
+    for s in watched:  # on the arm link's own geoms only: the hand's bodies are others
+        sensor = m.sensor(s["name"])
+        assert m.sensor_objtype[sensor.id] == mujoco.mjtObj.mjOBJ_BODY
+        assert m.body(int(m.sensor_objid[sensor.id])).name == s["objname"]
+    zero = torch.zeros(2, 22)
+    res = sim.step(zero)
+    assert (sim._obs["reads"]["arm_force"] == 0).all() and not res.terminated.any()
+    # A 2 N contact on the wrist link of copy 1, as its sensor would report it.
+    buf = sim.buf
+    buf["sensors"][1, task._arm_force_idx[2]] = [0.0, 2.0, 0.0]
+    task.contact_reads(buf)
+    assert buf["arm_force"][:, 0].tolist() == [0.0, 2.0]
+    reads = {"obj_pose": torch.zeros(2, 7) + 0.2, "arm_force": torch.as_tensor(buf["arm_force"])}
+    assert task.failed(reads).tolist() == [False, True]
     sim.close()

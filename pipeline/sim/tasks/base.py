@@ -446,7 +446,8 @@ class Task(ABC):
             if s["refname"] is not None:
                 sensor.reftype = mujoco.mjtObj.mjOBJ_BODY
                 sensor.refname = s["refname"]
-            sensor.intprm = [s["data"], _REDUCE_MAXFORCE if s["num"] > 1 else 0, s["num"]]
+            reduce = s.get("reduce", _REDUCE_MAXFORCE if s["num"] > 1 else 0)
+            sensor.intprm = [s["data"], reduce, s["num"]]
 
     def _resolve_contact_sensors(self, model: mujoco.MjModel) -> None:
         """Sensordata indices and the small matrices that turn them into the contact reads."""

@@ -25,7 +25,7 @@ from pipeline.sim.robot import (
     add_robot,
     base_spec,
 )
-from pipeline.sim.tasks.base import Task, TaskConfig
+from pipeline.sim.tasks.base import _CON_FORCE, _REDUCE_MAXFORCE, Task, TaskConfig
 
 DOWN = np.diag([1.0, -1.0, -1.0])  # flange z axis down, palm facing +x
 
@@ -47,6 +47,9 @@ class HandArmConfig(TaskConfig):
     start_joint_noise: float = 0.0  # rad, uniform noise on the start joints (hand, and arm
     # joints when `start_arm_q` is set), clipped to the joints' ranges
     fall_height: float = -0.05  # target below this z (m) ends the episode
+    # The arm (not the hand) pressing on anything harder than this (N) ends the episode, as in
+    # the authors' retrieval task; None: never.
+    arm_contact_limit: float | None = None
 
 
 class HandArmTask(Task):
@@ -185,6 +188,7 @@ class HandArmTask(Task):
         return {
             "tactile": (len(self.robot.link_bodies),),
             "non_target": (self.num_non_targets, 3),
+            "arm_force": (1,),
         }
 
     def static_reads(self) -> tuple[str, ...]:
@@ -199,6 +203,49 @@ class HandArmTask(Task):
 
     def tactile_geom_links(self, model: mujoco.MjModel) -> np.ndarray:
         return self.robot.geom_link
+
+    # ----- the arm's contacts (`arm_contact_limit`) ------------------------------------------
+    def _plan_contact_sensors(self, model: mujoco.MjModel) -> list[dict]:
+        """The base plan, plus one sensor per colliding arm link: its strongest contact's force
+        against anything (the hand is other bodies: its contacts are not the arm's)."""
+        plan = super()._plan_contact_sensors(model)
+        if self.cfg.arm_contact_limit is None:
+            return plan
+        for j, name in enumerate(self.arm_names.links):
+            body = model.body(name).id
+            geoms = np.flatnonzero(model.geom_bodyid == body)
+            if not (model.geom_contype[geoms] | model.geom_conaffinity[geoms]).any():
+                continue  # a link that cannot touch anything
+            plan.append(
+                dict(
+                    name=f"contact_arm/{j}",
+                    objtype="BODY",
+                    objname=name,
+                    refname=None,
+                    data=_CON_FORCE,
+                    num=1,
+                    reduce=_REDUCE_MAXFORCE,
+                    arm=j,
+                )
+            )
+        return plan
+
+    def _resolve_contact_sensors(self, model: mujoco.MjModel) -> None:
+        super()._resolve_contact_sensors(model)
+        rows = [
+            int(model.sensor_adr[model.sensor(s["name"]).id]) + np.arange(3)
+            for s in self._contact_plan
+            if "arm" in s
+        ]
+        self._arm_force_idx = np.array(rows, dtype=np.int64).reshape(-1, 3)
+
+    def contact_reads(self, buf: dict, rows: np.ndarray | None = None) -> None:
+        """The base reads, and `arm_force` (N,): the strongest contact force on an arm link."""
+        super().contact_reads(buf, rows)
+        if len(self._arm_force_idx):
+            sel = slice(None) if rows is None else rows
+            fv = buf["sensors"][sel][:, self._arm_force_idx]  # (n, links, 3)
+            buf["arm_force"][sel] = np.sqrt((fv * fv).sum(-1)).max(-1, keepdims=True)
 
     # ----- batch ----------------------------------------------------------------------------
     def privileged_layout(self) -> dict[str, int]:
@@ -247,4 +294,7 @@ class HandArmTask(Task):
         return torch.cat([r["arm_q"], r["hand_q"]], dim=1)
 
     def failed(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
-        return r["obj_pose"][:, 2] < self.cfg.fall_height
+        out = r["obj_pose"][:, 2] < self.cfg.fall_height
+        if self.cfg.arm_contact_limit is not None:
+            out = out | (r["arm_force"][:, 0] > self.cfg.arm_contact_limit)
+        return out

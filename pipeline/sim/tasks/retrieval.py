@@ -14,7 +14,8 @@ robot, is our -x):
   -x) wall and up;
 - gate c_t = (keypoint contact or floor or exit wall) and not (any other wall); success once
   the object has been within 0.075 m of the goal under the gate for 2 s (their 60 steps at
-  30 Hz, our 20 at 10 Hz); 10 s episodes; the episode ends when the object falls off.
+  30 Hz, our 20 at 10 Hz); 10 s episodes; the episode ends when the object falls off or the
+  arm (not the hand) presses on anything with more than 1 N.
 
 Start (`start="default"`): their arm joints (0, -1.0, 0, 0.5, 0, 0, 0) with the last joint turned
 by half a turn, and their hand joints, all with 0.2 rad of uniform noise. With their joints as
@@ -80,6 +81,7 @@ class RetrievalConfig(HandArmConfig):
     box_center: tuple[float, float] = (0.40, 0.0)
     goal: tuple[float, float, float] = (0.10, 0.0, 0.70)
     fall_height: float = 0.05  # object centre below this (under the table top): failed
+    arm_contact_limit: float | None = 1.0  # N on an arm link (not the hand): failed (theirs)
     start: str = "default"  # or "pre_contact" (TR-PrePose)
     start_arm_q: tuple[float, ...] | None = DEFAULT_ARM_Q
     hand_open: tuple[float, ...] = DEFAULT_HAND_Q
