@@ -1,8 +1,11 @@
 """Teacher methods compared at one budget: success figures, wall-clock, learning curves.
 
 Defaults reproduce the paper's object-state diagnostic: Box Push, `contact_explorer`
-against the `single_state` ablation, 3 seeds each (paper: 100% against 18%). The same
-script runs the Retrieval comparison:
+against the `single_state` ablation, 3 seeds each (paper: 100% against 18%). Fresh seeds of one
+method, solved runs stopping early (one invocation per core, then `--report-only`):
+    python benchmarks/teacher_comparison.py --methods contact_explorer --seeds 40 41 42 \
+        --threads 1 --stop-success 0.95 --out data/benchmarks/fresh
+The same script runs the Retrieval comparison:
     python benchmarks/teacher_comparison.py --task retrieval --methods contact_explorer tr \
         --seeds 0 --total-steps 3000000
 Each run is a normal `pipeline teacher` run under --out (resumable); a finished run is
@@ -68,6 +71,13 @@ def main() -> None:
         "finger) (authors' code); the same for single_state on a one-finger task",
     )
     ap.add_argument(
+        "--stop-success",
+        type=float,
+        default=None,
+        help="stop a run once an evaluation reaches this success rate (sweeps over fresh "
+        "seeds: solved runs free their core; 0.95 on Box Push means both starts solved)",
+    )
+    ap.add_argument(
         "--report-only",
         action="store_true",
         help="only read finished runs; never train or resume one (safe while others train)",
@@ -86,6 +96,7 @@ def main() -> None:
                 threads=args.threads,
                 out=out,
                 progress=False,
+                stop_success=args.stop_success,
                 explorer=ContactExplorerConfig(max_scope=args.max_scope),
             )
             summary_path = cfg.run_dir() / "summary.json"

@@ -67,6 +67,9 @@ class TeacherConfig:
     resume: bool = False  # continue the run in the output folder from its last checkpoint
     eval_every: int = 0  # environment steps between deterministic evaluations; 0: 1/20 of total
     eval_envs: int = 32  # copies (= episodes) per evaluation
+    # Stop once an evaluation reaches this success rate (sweeps over seeds: a solved run frees
+    # its core early; the summary says it stopped there). None: train the whole budget.
+    stop_success: float | None = None
     checkpoint_seconds: float = 60.0  # also at every evaluation and at the end
     bonus_weight: float = 1.0  # reward = task reward + weight * bonus
     # The first episode of each copy ends after a random number of steps (its time-out, which
@@ -86,6 +89,8 @@ class TeacherConfig:
         check_range("total-steps", self.total_steps, 1)
         check_range("eval-envs", self.eval_envs, 1, MAX_ENVS)
         check_range("eval-every", self.eval_every, 0)
+        if self.stop_success is not None:
+            check_range("stop-success", self.stop_success, 0, 1)
         check_range("checkpoint-seconds", self.checkpoint_seconds, 1)
         check_range("bonus-weight", self.bonus_weight, 0)
         p = self.ppo
@@ -436,6 +441,7 @@ class TeacherRun:
                     next_eval += eval_every
 
         stop = StopRequests()
+        stopped_at_target = False
         try:
             stop.__enter__()
             if self.step == 0:  # the untrained policy, as the curves' first point
@@ -480,6 +486,9 @@ class TeacherRun:
                     last_ckpt = now
                 if "eval_success" in rec:
                     self.plot_coverage(log.records)
+                    if cfg.stop_success is not None and rec["eval_success"] >= cfg.stop_success:
+                        stopped_at_target = True
+                        break
                 if bar is not None:
                     bar.update(per_iter)
                     bar.set_postfix(
@@ -513,6 +522,7 @@ class TeacherRun:
             "steps": self.step,
             "wall_s": self.wall_s,
             **paper_figures(self.evals, cfg.total_steps),
+            "stopped_at_success": stopped_at_target,
             "evals": self.evals,
         }
         tmp = self.dir / "summary.json.tmp"
@@ -530,11 +540,12 @@ def run_teacher(cfg: TeacherConfig) -> dict[str, Any]:
         return "n/a" if x is None else f"{100 * x:.0f}%"
 
     reach = summary["steps_to_70pct"]
+    stopped = summary["stopped_at_success"]
     print(
         f"{cfg.task}/{cfg.method} seed {cfg.seed}: best success {pct(summary['best_success'])}, "
         f"at 40% of training {pct(summary['success_at_40pct'])}, steps to 70% "
         f"{'not reached' if reach is None else f'{reach:,}'} ({summary['steps']:,} steps in "
-        f"{summary['wall_s']:.0f} s)"
+        f"{summary['wall_s']:.0f} s{'; stopped at --stop-success' if stopped else ''})"
     )
     print(f"  checkpoint  {d / 'last.safetensors'}  (best: {d / 'best.safetensors'})")
     print(f"  metrics     {d / 'metrics.jsonl'}  (TensorBoard: {d / 'tb'})")

@@ -233,3 +233,14 @@ def test_coverage_picture_colours_touched_regions_and_names_the_fingers(tmp_path
     path = plot_coverage(counts, points, regions, records, tmp_path / "c.png", "t", ["a", "b"])
     image = matplotlib.image.imread(path)
     assert image.shape[0] > 200 and image.shape[1] > 200 and not (tmp_path / "c.tmp.png").exists()
+
+
+def test_a_run_stops_once_an_evaluation_reaches_stop_success(tmp_path):
+    cfg = tiny(tmp_path, total_steps=640, eval_every=64, stop_success=0.0)
+    summary = TeacherRun(cfg).run()
+    assert summary["steps"] == 64 and summary["stopped_at_success"]  # the first evaluation
+    assert [s for s, _ in summary["evals"]] == [0, 64]
+    full = TeacherRun(tiny(tmp_path / "b", total_steps=128)).run()
+    assert full["steps"] == 128 and not full["stopped_at_success"]
+    with pytest.raises(ValueError, match="stop-success"):
+        tiny(tmp_path, stop_success=1.5)
