@@ -22,7 +22,7 @@ import torch
 
 from pipeline.sim.batch import BatchedSim
 from pipeline.teacher.bonuses import explore_context, make_bonus
-from pipeline.teacher.explorer import EXPLORE_KEYS
+from pipeline.teacher.explorer import EXPLORE_KEYS, ContactExplorerConfig
 
 
 def main() -> None:
@@ -32,6 +32,10 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=160)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--methods", nargs="+", default=["contact_explorer", "single_state"])
+    ap.add_argument(
+        "--occlusion", choices=["region", "point", "off"], default=None,
+        help="ContactExplorer's occlusion test (default: the config's)",
+    )  # fmt: skip
     ap.add_argument("--out", default="data/benchmarks/bonus_cost.json")
     args = ap.parse_args()
     results = {}
@@ -39,8 +43,11 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     for method in args.methods:
         sim = BatchedSim(args.task, num_envs=args.num_envs, seed=0, threads=args.threads)
-        batched = make_bonus(method, explore_context(sim), seed=0)
-        per_step = make_bonus(method, explore_context(sim), seed=0)
+        explorer = (
+            None if args.occlusion is None else ContactExplorerConfig(occlusion=args.occlusion)
+        )
+        batched = make_bonus(method, explore_context(sim), seed=0, explorer=explorer)
+        per_step = make_bonus(method, explore_context(sim), seed=0, explorer=explorer)
         res = sim.reset()
         gen = torch.Generator().manual_seed(0)
         t_step, t_batch, t_single, t_update = [], [], [], []
