@@ -7,7 +7,6 @@ singulation and `HookAndLift` solves retrieval. None is a policy worth learning 
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 import torch
 
@@ -147,7 +146,7 @@ class HookAndLift:
     SQUEEZE = 0.3  # rad past contact for the middle finger's MCP once pinching
 
     def __init__(self, sim: BatchedSim, gain: float = 0.6, rot_gain: float = 0.5):
-        from pipeline.sim.tasks.retrieval import DEFAULT_ARM_Q, HOOK_HAND, HOOK_KEYPOINT, Retrieval
+        from pipeline.sim.tasks.retrieval import HOOK_HAND, Retrieval
 
         task = sim.task
         if not isinstance(task, Retrieval):
@@ -163,16 +162,8 @@ class HookAndLift:
         self.ready = self.hook[12:].copy()
         # Pinch: the thumb closes past its contact pose by as much again as it moved.
         self.pinch = self.THUMB + (self.THUMB - self.ready)
-        # The middle pad in the flange frame and the flange orientation, at the default start.
-        model = task.model
-        data = mujoco.MjData(model)
-        data.qpos[task.robot.arm_qpos] = DEFAULT_ARM_Q
-        data.qpos[task.robot.hand_qpos] = self.hook
-        mujoco.mj_kinematics(model, data)
-        s = task.robot.flange_site
-        self.rot = data.site_xmat[s].reshape(3, 3).copy()
-        kp = model.site(HOOK_KEYPOINT).id
-        self.pad_in_flange = self.rot.T @ (data.site_xpos[kp] - data.site_xpos[s])
+        # The flange orientation of the default start and the middle pad in the flange frame.
+        self.rot, self.pad_in_flange = task.hook_frame(task.model)
 
     def _targets(self, i: int, pad: np.ndarray, obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Copy i's pad target (3,) and hand joint targets (16,); advances its phase."""

@@ -31,6 +31,7 @@ pointing straight down from its knuckle, the thumb held ready), with the middle 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import mujoco
@@ -117,8 +118,6 @@ class Retrieval(HandArmTask):
         cfg = cfg if cfg is not None else RetrievalConfig()
         if cfg.start == "pre_contact":
             # HandArmTask's IK start, onto the pose `start_pose` works out.
-            import dataclasses
-
             cfg = dataclasses.replace(
                 cfg,
                 start_arm_q=None,
@@ -131,23 +130,29 @@ class Retrieval(HandArmTask):
     def start_seed(self) -> np.ndarray:
         return np.array(DEFAULT_ARM_Q)
 
-    def start_pose(self, model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
-        """pre_contact: the default start's flange orientation, placed so that the hook's middle
-        fingertip is `pre_contact_height` above the top face, `pre_contact_inset` in from its
-        far edge."""
-        cfg = self.cfg
+    def hook_frame(self, model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+        """The default start's flange orientation (3, 3) and, with the hand in `HOOK_HAND`, the
+        hook's middle-fingertip pad in the flange frame (3,) (the pre_contact start and the
+        scripted solution place the hand by it)."""
         data = mujoco.MjData(model)
         data.qpos[self.robot.arm_qpos] = DEFAULT_ARM_Q
         data.qpos[self.robot.hand_qpos] = HOOK_HAND
         mujoco.mj_kinematics(model, data)
         s = self.robot.flange_site
         rot = data.site_xmat[s].reshape(3, 3).copy()
-        kp = model.site(HOOK_KEYPOINT).id
-        offset = data.site_xpos[kp] - data.site_xpos[s]
+        pad = data.site_xpos[model.site(HOOK_KEYPOINT).id] - data.site_xpos[s]
+        return rot, rot.T @ pad
+
+    def start_pose(self, model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+        """pre_contact: the default start's flange orientation, placed so that the hook's middle
+        fingertip is `pre_contact_height` above the top face, `pre_contact_inset` in from its
+        far edge."""
+        cfg = self.cfg
+        rot, pad = self.hook_frame(model)
         far = cfg.box_center[0] + cfg.object_size[0] / 2
         tip = np.array([far - cfg.pre_contact_inset, cfg.box_center[1], cfg.rim])
         tip[2] += cfg.pre_contact_height
-        return tip - offset, rot
+        return tip - rot @ pad, rot
 
     def build_scene(self, spec: mujoco.MjSpec) -> None:
         cfg = self.cfg
