@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import shutil
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -39,3 +42,23 @@ def check_writable(path: Path, flag: str = "out") -> None:
             pass
     except OSError as e:
         raise ValueError(f"--{flag} {path} is not writable: {e.strerror or e}") from None
+
+
+def _holds_files(path: Path) -> bool:
+    return any(p.is_file() or p.is_symlink() for p in path.rglob("*"))
+
+
+@contextmanager
+def output_folder(path: Path, flag: str = "out") -> Iterator[Path]:
+    """A run's output folder: checked writable (and created) before any work; if the run then
+    fails before it wrote a file there, the folder it created is removed again, so a failed
+    run leaves no empty folder behind that a later run would mistake for a used one."""
+    path = Path(path)
+    created = [p for p in (path, *path.parents) if not p.exists()]
+    check_writable(path, flag)
+    try:
+        yield path
+    except BaseException:
+        if created and path.is_dir() and not _holds_files(path):
+            shutil.rmtree(created[-1] if not _holds_files(created[-1]) else path)
+        raise

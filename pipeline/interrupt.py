@@ -22,23 +22,45 @@ class Interrupted(Exception):
         self.exit_code = 128 + signum
 
 
+class SignalExit(KeyboardInterrupt):
+    """SIGTERM (or a second signal) where no state is left to save: unwinds like Ctrl-C, so
+    `finally` blocks run, and the console ends with one line and exit status 128 + signal."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+        self.exit_code = 128 + signum
+
+
+def raise_on_sigterm() -> None:
+    """Make SIGTERM unwind the stack as Ctrl-C does (the console script installs this first,
+    so a SIGTERM while the modules load, or in a stage without a resumable loop, still ends
+    with one line; `StopRequests` takes over inside the long loops)."""
+
+    def handler(signum, frame) -> None:
+        raise SignalExit(signum)
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, handler)
+
+
 class StopRequests:
     """Context manager: SIGINT and SIGTERM set `signum` instead of killing the process."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self) -> None:
+    def __init__(self, on_signal: str = "saving a checkpoint at the end of this iteration") -> None:
+        self.on_signal = on_signal  # what the first signal makes the run do, for the message
         self.signum: int | None = None
         self._previous: dict[int, object] = {}
 
     def _handle(self, signum, frame) -> None:
         if self.signum is not None:  # the second one: stop now
-            raise KeyboardInterrupt
+            raise SignalExit(signum)
         self.signum = signum
         name = signal.Signals(signum).name
         print(
-            f"\npipeline: {name}: saving a checkpoint at the end of this iteration "
-            "(again to stop at once)",
+            f"\npipeline: {name}: {self.on_signal} (again to stop at once)",
             file=sys.stderr,
             flush=True,
         )
@@ -59,7 +81,7 @@ class StopRequests:
         return "" if self.signum is None else signal.Signals(self.signum).name
 
 
-def resume_command() -> str:
-    """This process's `pipeline` command line with `--resume` added."""
+def resume_command(add: bool = True) -> str:
+    """This process's `pipeline` command line, with `--resume` added (`add`) or as it was."""
     args = [a for a in sys.argv[1:] if a != "--resume"]
-    return shlex.join(["pipeline", *args, "--resume"])
+    return shlex.join(["pipeline", *args, *(["--resume"] if add else [])])

@@ -519,6 +519,7 @@ class ControlLoop:
         self.log = log
         self.stop_event = threading.Event()
         self.stop_reason: str | None = None
+        self.stop_signal: int | None = None  # the signal that stopped the run, if one did
         self.joints: SensorBuffer[JointState] = SensorBuffer("joints", cfg.tuning.buffer_size)
         self.frames: dict[str, SensorBuffer[Frame]] = {
             c.name: SensorBuffer(c.name, cfg.tuning.buffer_size) for c in self.cameras
@@ -787,6 +788,8 @@ def handle_signals(loop: ControlLoop) -> Iterator[Callable[[int, Any], None]]:
     """
 
     def handler(signum: int, frame: Any) -> None:
+        if loop.stop_signal is None:
+            loop.stop_signal = signum
         loop.request_stop(f"signal {signal.Signals(signum).name}")
 
     if threading.current_thread() is not threading.main_thread():

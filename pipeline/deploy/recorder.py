@@ -353,11 +353,10 @@ def timing_row(rec: TickRecord) -> np.ndarray:
 
 def read_bag(path: Path) -> dict[str, list[tuple[int, Any]]]:
     """Every message of a bag by topic: [(log time ns, deserialised message), ...]."""
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
+    from pipeline.perception.bags import open_bag
 
     out: dict[str, list[tuple[int, Any]]] = {}
-    with AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+    with open_bag(path) as reader:
         for conn in reader.connections:
             out.setdefault(conn.topic, [])
         for conn, t_ns, raw in reader.messages():

@@ -9,11 +9,13 @@ and `timing.json` (tick period, latency, overruns, holds, the episode's outcome)
 
 from __future__ import annotations
 
+import signal
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipeline.config import check_finite, output_folder
 from pipeline.deploy.hardware import HardwareConfig, HardwareRig
 from pipeline.deploy.loop import (
     ActionSource,
@@ -28,6 +30,7 @@ from pipeline.deploy.replay import ReplaySource, load_episode, prepare_rig, repl
 from pipeline.deploy.robot import ACTION_DIM, JOINT_DIM, SimRig, SimRigConfig
 from pipeline.deploy.safety import SafetyConfig
 from pipeline.distill.student import ObservationHistory, Student, latest_student, load_student
+from pipeline.interrupt import Interrupted, StopRequests
 from pipeline.perception.masks import SimMask, target_geom_ids
 from pipeline.perception.pointcloud import PointCloudBuilder
 from pipeline.sim.tasks import DEFAULT_TASK, Task, get_task_class, make_task
@@ -58,6 +61,7 @@ class DeployConfig:
     tuning: LoopTuning = field(default_factory=LoopTuning)
 
     def __post_init__(self) -> None:
+        check_finite(self)
         if not self.dry_run and self.hardware is None:
             raise ValueError(
                 "no robot to run on: pass --dry-run for the simulated rig, or --hardware FILE "
@@ -118,6 +122,17 @@ def run_deploy(
     `task` overrides --task with a configured Task (tests use this); `student` overrides
     --student with a model in memory.
     """
+    # A signal before the loop runs (loading, connecting) stops it at its first tick, so even
+    # an early Ctrl-C or SIGTERM ends with the robot held, a closed bag and timing.json.
+    with StopRequests(
+        "stopping once the loop has started: it holds the robot, closes the bag"
+    ) as early:
+        return _deploy(cfg, task, student, early)
+
+
+def _deploy(
+    cfg: DeployConfig, task: Task | None, student: Student | None, early: StopRequests
+) -> dict[str, Any]:
     # Phase: task and action source.
     if task is None:
         get_task_class(cfg.task)
@@ -150,9 +165,17 @@ def run_deploy(
         tuning=cfg.tuning,
     )
     out = cfg.out_dir()
-    out.mkdir(parents=True, exist_ok=True)
+    with output_folder(out):  # checked writable first; removed again if the run fails empty
+        result, recorder, replay, loop_cfg, bag, stop_signal = _run_loop(
+            cfg, task, episode, source, history, loop_cfg, out, early
+        )
+    return _report(
+        cfg, task, episode, student_path, result, recorder, replay, loop_cfg, bag, out, stop_signal
+    )
 
-    # Phase: the rig, the loop, the run.
+
+def _run_loop(cfg, task, episode, source, history, loop_cfg, out, early):
+    """The rig, the loop, the run (the signals of `early` that came before it stop it at once)."""
     if cfg.dry_run:
         rig: SimRig | HardwareRig = SimRig(task, cfg.sim, cfg.safety)
     else:
@@ -183,12 +206,18 @@ def run_deploy(
             status=rig.outcome if isinstance(rig, SimRig) else None,
         )
         with handle_signals(loop):
+            if early.signum is not None:
+                loop.stop_signal = early.signum
+                loop.request_stop(f"signal {early.name}")
             result = loop.run()
         replay = (
             replay_report(rig, episode) if episode is not None and isinstance(rig, SimRig) else None
         )
+    return result, recorder, replay, loop_cfg, bag, loop.stop_signal
 
-    # Phase: report.
+
+def _report(cfg, task, episode, student_path, result, recorder, replay, loop_cfg, bag, out, sig):
+    """Write timing.json, print the summary and the paths; a signal exits 128 + its number."""
     stats = timing_stats(result.records, loop_cfg.rate_hz)
     outcome = None if result.outcome is None else asdict(result.outcome)
     summary: dict[str, Any] = {
@@ -230,6 +259,9 @@ def run_deploy(
     if cfg.record:
         print(f"  bag      {bag}")
     print(f"  timing   {timing_path}")
+    if sig is not None:
+        name = signal.Signals(sig).name
+        raise Interrupted(sig, f"{name}: deploy stopped after {stats['ticks']} ticks, robot held")
     return summary
 
 

@@ -9,6 +9,7 @@ resumes where its last batch ended and the dataset loads at every point.
 
 from __future__ import annotations
 
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,8 +18,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from pipeline.distill.dataset import DatasetSpec, EpisodeWriter
+from pipeline.config import check_finite, check_range, output_folder
+from pipeline.distill.dataset import DatasetError, DatasetSpec, EpisodeWriter
+from pipeline.interrupt import Interrupted, resume_command
 from pipeline.sim.tasks import DEFAULT_TASK, Task, get_task_class
+
+MAX_COLLECT_ENVS = 256
 
 
 @dataclass(frozen=True)
@@ -40,8 +45,23 @@ class CollectConfig:
     deterministic: bool = True  # the teacher's mean action (False: sampled)
     progress: bool = True
 
+    def __post_init__(self) -> None:
+        check_finite(self)
+        check_range("episodes", self.episodes, 1, 1_000_000)
+        # Each copy holds its simulation and two ray-cast cameras (4.3 MB measured on
+        # singulation) and an episode of 16 KB clouds: 256 copies stay near 2 GB.
+        check_range("num-envs", self.num_envs, 1, MAX_COLLECT_ENVS)
+        check_range("threads", self.threads, 1, 256)
+        check_range("max-attempts", self.max_attempts, 0)
+        check_range("give-up-after", self.give_up_after, 1)
+        check_range("flush-every", self.flush_every, 1, 10_000)
+
     def out_dir(self) -> Path:
         return Path(self.out) if self.out is not None else Path("data/datasets") / self.task
+
+
+class TeacherTooWeak(DatasetError):
+    """The teacher succeeds too rarely to fill the dataset (a user error: train it further)."""
 
 
 class RigObserver:
@@ -78,14 +98,17 @@ class RigObserver:
 def run_collect(cfg: CollectConfig, task: Task | None = None) -> dict[str, Any]:
     """Collect; prints a one-line summary and the dataset path. `task` overrides --task
     with a configured Task object (tests use easy success thresholds this way)."""
+    if task is None:
+        get_task_class(cfg.task)
+    with output_folder(cfg.out_dir()):  # checked writable before any rollout
+        return _collect(cfg, task)
+
+
+def _collect(cfg: CollectConfig, task: Task | None) -> dict[str, Any]:
     from pipeline.sim.batch import BatchedSim
     from pipeline.teacher.train import latest_teacher, load_teacher
 
-    if task is None:
-        get_task_class(cfg.task)
     name = task.name if task is not None else cfg.task
-    if cfg.episodes < 1 or cfg.num_envs < 1:
-        raise ValueError("--episodes and --num-envs must be positive")
     path = Path(cfg.teacher) if cfg.teacher is not None else latest_teacher(name, cfg.teachers_root)
     policy, _ = load_teacher(path, name)
     out = cfg.out_dir()
@@ -133,7 +156,7 @@ def run_collect(cfg: CollectConfig, task: Task | None = None) -> dict[str, Any]:
         while kept + len(writer.pending) < cfg.episodes:
             ok_so_far = kept + len(writer.pending) - done_before
             if attempted >= max_attempts or (attempted >= cfg.give_up_after and ok_so_far == 0):
-                raise RuntimeError(
+                raise TeacherTooWeak(
                     f"the teacher {path} succeeded in {ok_so_far} of {attempted} episodes, "
                     "too few to go on. "
                     "Train it further (`pipeline teacher --resume`) or lower --episodes."
@@ -174,6 +197,13 @@ def run_collect(cfg: CollectConfig, task: Task | None = None) -> dict[str, Any]:
                 )
         kept = writer.flush()
         writer.update_meta(attempted=attempted)
+    except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: the committed batches are the dataset
+        signum = getattr(e, "signum", signal.SIGINT)
+        raise Interrupted(
+            signum,
+            f"{signal.Signals(signum).name}: stopped; {out} holds {writer.episodes} episodes "
+            f"(the unfinished batch is dropped); go on with: {resume_command(add=False)}",
+        ) from None
     finally:
         if bar is not None:
             bar.close()

@@ -7,15 +7,21 @@ teacher's state), `action`, `episode_success` and, from simulation, `sim.qpos` /
 Only LeRobot writes the files (`LeRobotDataset.create` / `resume`, `add_frame`,
 `save_episode`, `finalize`).
 
-Crash safety: episodes are written in batches. A batch is a transaction: before it, the
-dataset's file list and `meta/` are recorded in `collect_state.json`; after `finalize` the
-state is marked committed. A run killed mid-batch leaves the state uncommitted, and the next
-open rolls the folder back to the last committed batch, so the dataset on disk loads at every
-point and a resumed run only redoes the lost batch.
+Crash safety: episodes are written in batches, and a batch never touches the dataset in place.
+It is written into a staged copy beside it (`.<name>.staging`: the data files hard-linked, since
+LeRobot's resume starts new data files and never reopens old ones, and `meta/` copied), which
+then replaces the dataset in one atomic exchange of the two folders (Linux `renameat2`
+RENAME_EXCHANGE). So whatever instant a run is killed at, even `kill -9` mid-write, the folder
+holds the last committed batch and loads as it is, with LeRobot or `pipeline distill`, with no
+repair; the next `pipeline collect` drops the stale staging folder and redoes the lost batch.
+Where the file system cannot exchange two folders, two renames are used, and a dataset killed
+between them is restored from `.<name>.previous` when the writer next opens it.
 """
 
 from __future__ import annotations
 
+import ctypes
+import errno
 import json
 import logging
 import os
@@ -85,6 +91,42 @@ def _files(root: Path) -> list[str]:
     return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
 
 
+def _staged_copy(src: Path, dst: Path) -> None:
+    """`dst` = a copy of the dataset `src` that a LeRobot resume may write into without
+    touching `src`: data files hard-linked (LeRobot appends new files, never rewrites old
+    ones; `test_a_resume_leaves_the_old_data_files_alone` pins that), everything else copied."""
+    for p in sorted(src.rglob("*")):
+        rel = p.relative_to(src)
+        q = dst / rel
+        if p.is_dir():
+            q.mkdir(parents=True, exist_ok=True)
+        elif rel.parts[0] == "data":
+            q.parent.mkdir(parents=True, exist_ok=True)
+            os.link(p, q)
+        else:
+            q.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(p, q)
+
+
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two folders atomically; False where the system cannot (then nothing moved)."""
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):  # not Linux, or a libc without it
+        return False
+    rc = fn(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE)
+    if rc == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(a))
+
+
 class EpisodeWriter:
     """Appends whole episodes to a LeRobot dataset in crash-safe batches."""
 
@@ -100,17 +142,33 @@ class EpisodeWriter:
         )
         self.meta = meta
         self.pending: list[dict[str, np.ndarray]] = []
+        self.staging = self.root.parent / f".{self.root.name}.staging"
+        self.previous = self.root.parent / f".{self.root.name}.previous"
+        if not self.root.exists() and self.previous.exists():  # killed between two renames
+            os.rename(self.previous, self.root)
+        # A staging folder is a batch that did not land, or the old version after a swap.
+        shutil.rmtree(self.staging, ignore_errors=True)
+        shutil.rmtree(self.previous, ignore_errors=True)
         state_path = self.root / STATE_FILE
         aside = self.root.parent / f".{self.root.name}.{STATE_FILE}"
-        if aside.exists():  # killed while LeRobot created the dataset: nothing was committed
+        if aside.exists():  # older versions: killed while LeRobot created the dataset
             shutil.rmtree(self.root, ignore_errors=True)
             aside.unlink()
         if state_path.exists():
-            state = json.loads(state_path.read_text())
-            if not state.get("committed", False):
+            try:
+                state = json.loads(state_path.read_text())
+            except (OSError, ValueError) as e:
+                raise DatasetError(f"{state_path} is unreadable ({e}); choose another --out") from e
+            if not state.get("committed", False):  # written in place by an older version
                 self._rollback(state)
                 state = json.loads(state_path.read_text())
             self._check_compatible(state)
+            bad = _corrupt_parquet(self.root)
+            if bad is not None:  # found before any rollout, not at the first write
+                raise DatasetError(
+                    f"the dataset at {self.root} has a corrupt file {bad[0]} ({bad[1]}); "
+                    "choose another --out"
+                )
             self.state = state
         elif self.root.exists() and any(self.root.iterdir()):
             raise DatasetError(
@@ -132,7 +190,8 @@ class EpisodeWriter:
             )
 
     def _rollback(self, state: dict) -> None:
-        """Undo an interrupted batch: drop its new files, restore the metadata copy."""
+        """Undo a batch an older version was killed in (it wrote in place): drop its new
+        files, restore its metadata copy."""
         keep = set(state.get("files", []))
         for rel in _files(self.root):
             if rel not in keep and not rel.startswith(".meta_backup") and rel != STATE_FILE:
@@ -159,33 +218,23 @@ class EpisodeWriter:
         self.pending.append(frames)
 
     def flush(self) -> int:
-        """Write the queued episodes as one transaction; returns the dataset's episode count."""
+        """Write the queued episodes as one batch (see the module's note on crash safety);
+        returns the dataset's episode count."""
         if not self.pending:
             return self.episodes
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         _quiet_hf()
         self.root.parent.mkdir(parents=True, exist_ok=True)
-        exists = (self.root / "meta" / "info.json").exists()
-        backup = self.root / ".meta_backup"
-        shutil.rmtree(backup, ignore_errors=True)
-        if exists:
-            shutil.copytree(self.root / "meta", backup)
-        self.root.mkdir(parents=True, exist_ok=True)
-        begin = {**self.state, "committed": False, "files": _files(self.root)}
-        _atomic_json(self.root / STATE_FILE, begin)
-        if exists:
-            ds = LeRobotDataset.resume(self.repo_id, root=self.root)
+        shutil.rmtree(self.staging, ignore_errors=True)
+        if (self.root / "meta" / "info.json").exists():
+            _staged_copy(self.root, self.staging)
+            ds = LeRobotDataset.resume(self.repo_id, root=self.staging)
         else:
-            # LeRobot creates the folder itself: move our state file aside meanwhile.
-            tmp_state = self.root.parent / f".{self.root.name}.{STATE_FILE}"  # see __init__
-            os.replace(self.root / STATE_FILE, tmp_state)
-            self.root.rmdir()
             ds = LeRobotDataset.create(
-                self.repo_id, fps=self.fps, features=self.spec.features(), root=self.root,
+                self.repo_id, fps=self.fps, features=self.spec.features(), root=self.staging,
                 use_videos=False,
             )  # fmt: skip
-            os.replace(tmp_state, self.root / STATE_FILE)
         _quiet_hf()  # again: LeRobot's create / resume turn the bars back on when they return
         for ep in self.pending:
             for i in range(len(ep["action"])):
@@ -194,37 +243,71 @@ class EpisodeWriter:
                 ds.add_frame(frame)
             ds.save_episode()
         ds.finalize()
-        self.state = {
-            **self.state,
-            "committed": True,
-            "episodes": self.episodes + len(self.pending),
-        }
-        self.state.pop("files", None)
-        _atomic_json(self.root / STATE_FILE, self.state)
-        shutil.rmtree(backup, ignore_errors=True)
+        state = {**self.state, "committed": True, "episodes": self.episodes + len(self.pending)}
+        _atomic_json(self.staging / STATE_FILE, state)
+        self._swap_in()
+        self.state = state
         self.pending.clear()
         return self.episodes
+
+    def _swap_in(self) -> None:
+        """The staged batch becomes the dataset in one step; the old version is removed."""
+        if not self.root.exists() or not any(self.root.iterdir()):
+            os.replace(self.staging, self.root)  # onto nothing or an empty folder: atomic
+        elif _exchange(self.staging, self.root):
+            shutil.rmtree(self.staging)
+        else:  # two renames; __init__ restores `previous` if a kill falls between them
+            os.rename(self.root, self.previous)
+            os.rename(self.staging, self.root)
+            shutil.rmtree(self.previous)
 
     def update_meta(self, **kw) -> None:
         self.state.update(kw)
         _atomic_json(self.root / STATE_FILE, self.state)
 
 
+def _corrupt_parquet(root: Path) -> tuple[Path, str] | None:
+    """The first parquet file under `root` whose footer cannot be read, and why."""
+    import pyarrow.parquet as pq
+
+    for f in sorted(root.rglob("*.parquet")):
+        try:
+            _ = pq.ParquetFile(f).metadata
+        except Exception as e:  # pyarrow raises ArrowInvalid, OSError, ...
+            return f, str(e).splitlines()[0] if str(e) else type(e).__name__
+    return None
+
+
 def load_dataset(root: Path, history: int = 1, fps: int | None = None):
     """A LeRobotDataset at `root`; history > 1 stacks the last `history` frames of the
-    observations (padding at an episode's start, as LeRobot does)."""
+    observations (padding at an episode's start, as LeRobot does). A missing, empty or
+    corrupt dataset raises DatasetError naming the folder or the broken file."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = Path(root)
-    info = root / "meta" / "info.json"
-    if not info.is_file():
+    info_path = root / "meta" / "info.json"
+    if not info_path.is_file():
         raise DatasetError(f"no LeRobot dataset at {root} (missing meta/info.json)")
-    fps = fps or json.loads(info.read_text())["fps"]
+    try:
+        info = json.loads(info_path.read_text())
+        episodes = int(info["total_episodes"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise DatasetError(f"{info_path} is not a LeRobot dataset description ({e})") from e
+    if episodes == 0:  # LeRobot would go looking for the episodes on the hub
+        raise DatasetError(f"the dataset at {root} holds no episodes; collect some first")
+    fps = fps or info["fps"]
     delta = None
     if history > 1:
         steps = [-(history - 1 - k) / fps for k in range(history)]
         delta = {"observation.point_cloud": steps, "observation.state": steps}
+    bad = _corrupt_parquet(root)  # footers only: milliseconds, and LeRobot's own error
+    if bad is not None:  # (logged by HF datasets, then raised) would not name the file
+        raise DatasetError(
+            f"the dataset at {root} has a corrupt file {bad[0]} ({bad[1]}); "
+            "collect it again, or into another --out"
+        )
     try:
         return LeRobotDataset(f"local/{root.name}", root=root, delta_timestamps=delta)
     except Exception as e:  # LeRobot raises many kinds; name the folder and the cause
-        raise DatasetError(f"cannot load the dataset at {root}: {e}") from e
+        cause = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise DatasetError(f"cannot load the dataset at {root}: {cause}") from e

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from pipeline.config import check_finite, check_range, output_folder
 from pipeline.distill.dataset import STATE_FILE, DatasetError, load_dataset
 from pipeline.distill.student import Student, StudentConfig, load_student, save_student
 from pipeline.interrupt import Interrupted, StopRequests, resume_command
@@ -65,6 +66,25 @@ class DistillConfig:
     dagger_epochs: int = 3  # fine-tuning epochs per round
     threads: int = 2
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        check_finite(self)
+        check_range("epochs", self.epochs, 1, 100_000)
+        check_range("batch-size", self.batch_size, 1, 65_536)
+        check_range("lr", self.lr, 1e-12, 1.0)
+        check_range("weight-decay", self.weight_decay, 0)
+        check_range("val-fraction", self.val_fraction, 1e-6, 0.5)
+        check_range("max-batches-per-epoch", self.max_batches_per_epoch, 0)
+        check_range("jitter", self.jitter, 0, 0.1)
+        check_range("drop", self.drop, 0, 0.9)
+        check_range("rigid-deg", self.rigid_deg, 0, 180)
+        check_range("rigid-m", self.rigid_m, 0, 1)
+        check_range("eval-episodes", self.eval_episodes, 0, 100_000)
+        check_range("eval-envs", self.eval_envs, 1, 256)
+        check_range("dagger-rounds", self.dagger_rounds, 0, 100)
+        check_range("dagger-episodes", self.dagger_episodes, 1, 100_000)
+        check_range("dagger-epochs", self.dagger_epochs, 1, 100_000)
+        check_range("threads", self.threads, 1, 256)
 
 
 def latest_dataset(root: Path = Path("data/datasets")) -> Path:
@@ -315,11 +335,17 @@ def train_student(
 
 def run_distill(cfg: DistillConfig) -> dict[str, Any]:
     """Train (unless --eval-only), evaluate closed-loop, print the summary and paths."""
-    from pipeline.distill.evaluate import evaluate_closed_loop
-
     root = Path(cfg.dataset) if cfg.dataset is not None else latest_dataset()
     task, teacher = dataset_task(root)
     out = Path(cfg.out) if cfg.out is not None else Path("data/students") / task
+    load_dataset(root)  # a missing, empty or corrupt dataset fails here, before any folder
+    with output_folder(out):  # checked writable before any work; removed again if left empty
+        return _distill(cfg, root, task, teacher, out)
+
+
+def _distill(cfg: DistillConfig, root: Path, task: str, teacher: str | None, out: Path):
+    from pipeline.distill.evaluate import evaluate_closed_loop
+
     summary: dict[str, Any] = {"task": task, "dataset": str(root)}
     if not cfg.eval_only:
         summary |= train_student(

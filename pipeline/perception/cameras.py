@@ -412,8 +412,6 @@ class BagCamera(Camera):
         reorder_window: int = 8,
     ):
         self.path = Path(path)
-        if not self.path.exists():
-            raise FileNotFoundError(f"bag {self.path} does not exist")
         if reorder_window < 1:
             raise ValueError(f"reorder_window must be >= 1, got {reorder_window}")
         self.depth_topic, self.info_topic, self.rgb_topic = depth_topic, info_topic, rgb_topic
@@ -452,11 +450,9 @@ class BagCamera(Camera):
         return self._calibration
 
     def _reader(self):
-        from rosbags.highlevel import AnyReader
-        from rosbags.typesys import Stores, get_typestore
+        from pipeline.perception.bags import open_bag
 
-        # ROS 1 bags carry their message definitions; older ROS 2 bags need a default store.
-        return AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+        return open_bag(self.path)
 
     def __iter__(self) -> Iterator[Frame]:
         """A fresh pass over all frames of the bag, in stamp order."""

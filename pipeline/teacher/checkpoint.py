@@ -83,9 +83,10 @@ def save_checkpoint(path: Path, tensors: dict[str, torch.Tensor], meta: dict[str
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
     os.close(fd)
-    os.chmod(tmp, 0o644)  # mkstemp makes it private; a checkpoint is an ordinary file
     try:
         save_file(tensors, tmp, metadata={"meta": json.dumps(meta)})
+        # After writing: mkstemp makes the file private, and safetensors keeps that mode.
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

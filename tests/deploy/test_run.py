@@ -192,3 +192,57 @@ def test_replay_of_a_missing_episode_says_what_exists(dataset, tmp_path):
         load_episode(dataset, 5)
     with pytest.raises(DatasetError, match="no LeRobot dataset"):
         run_deploy(DeployConfig(dry_run=True, replay=tmp_path / "nothing", out=tmp_path / "x"))
+
+
+def test_a_signal_before_the_loop_starts_still_ends_with_a_bag(student_path, tmp_path, monkeypatch):
+    """SIGTERM while the rig is being built: the loop stops at its first tick, the robot is
+    held, and the bag and timing.json are written; the run ends as stopped (143)."""
+    import os
+    import signal
+
+    import pipeline.deploy.run as run_mod
+    from pipeline.interrupt import Interrupted
+
+    class SignalledRig(run_mod.SimRig):
+        def __init__(self, *a, **kw):
+            os.kill(os.getpid(), signal.SIGTERM)
+            super().__init__(*a, **kw)
+
+    monkeypatch.setattr(run_mod, "SimRig", SignalledRig)
+    out = tmp_path / "run"
+    cfg = DeployConfig(dry_run=True, student=student_path, max_steps=50, out=out)
+    with pytest.raises(Interrupted, match="SIGTERM: deploy stopped after") as e:
+        run_deploy(cfg)
+    assert e.value.exit_code == 143
+    saved = json.loads((out / "timing.json").read_text())
+    assert saved["stop_reason"] == "signal SIGTERM" and saved["timing"]["ticks"] <= 1
+    events = [m.data for _, m in read_bag(out / "bag")["/deploy/events"]]
+    assert events[-1] == "stop: signal SIGTERM"
+
+
+def test_sigterm_mid_run_exits_143_in_one_line_with_a_readable_bag(student_path, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", "deploy", "--dry-run", "--student",
+         str(student_path), "--out", str(out), "--max-steps", "100000",
+         "--no-stop-on-success"],
+        stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.time() + 120
+    while not (out / "bag").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.1)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGTERM)
+    stdout, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("pipeline: SIGTERM: deploy stopped after")
+    assert "signal SIGTERM" in stdout and str(out / "bag") in stdout
+    bag = read_bag(out / "bag")
+    assert bag["/deploy/events"][-1][1].data == "stop: signal SIGTERM"
+    assert len(bag["/joint_states"]) >= 1

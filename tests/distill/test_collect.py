@@ -7,6 +7,7 @@ import pytest
 
 from pipeline.distill.collect import CollectConfig, run_collect
 from pipeline.distill.dataset import STATE_FILE, DatasetError, load_dataset
+from pipeline.interrupt import Interrupted
 from pipeline.teacher.checkpoint import CheckpointError
 from pipeline.teacher.ppo import PPOConfig
 from pipeline.teacher.train import TeacherConfig, TeacherRun
@@ -56,13 +57,18 @@ def test_collect_resumes_and_survives_a_kill_mid_write(teacher, tmp_path, monkey
         raise KeyboardInterrupt
 
     monkeypatch.setattr(LeRobotDataset, "finalize", killed)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(Interrupted, match=r"holds 2 episodes .*go on with: pipeline") as e:
         collect(teacher, out, easy(), episodes=4, flush_every=2)
+    assert e.value.exit_code == 130
     monkeypatch.undo()
-    assert json.loads((out / STATE_FILE).read_text())["committed"] is False
-    summary = collect(teacher, out, easy(), episodes=4, flush_every=2)  # rolls back, goes on
+    # The killed batch was written beside the dataset, which is untouched and loads as it is.
+    assert (tmp_path / ".ds.staging").is_dir()
+    assert json.loads((out / STATE_FILE).read_text())["episodes"] == 2
+    assert LeRobotDataset("local/ds", root=out).num_episodes == 2
+    summary = collect(teacher, out, easy(), episodes=4, flush_every=2)  # redoes the lost batch
     assert summary["episodes"] == 4
     assert load_dataset(out).num_episodes == 4
+    assert not (tmp_path / ".ds.staging").exists()
 
 
 def test_teacher_of_another_task_is_refused(tmp_path):

@@ -213,3 +213,22 @@ def test_image_decoding_handles_float_depth_padding_and_bgr():
     msg = m.image(0.0, mm.astype(">u2"), "16UC1")
     msg.is_bigendian = 1
     np.testing.assert_allclose(decode_depth(msg), [[1.0, 0.0, 65.535]], rtol=1e-6)
+
+
+def test_a_garbage_or_truncated_bag_is_one_clear_error_naming_it(tmp_path):
+    from pipeline.deploy.recorder import read_bag
+    from pipeline.perception.bags import BagError
+
+    rng = np.random.default_rng(0)
+    garbage = tmp_path / "garbage.bag"
+    garbage.write_bytes(rng.bytes(5000))
+    ros2 = tmp_path / "ros2"
+    ros2.mkdir()
+    (ros2 / "metadata.yaml").write_bytes(rng.bytes(3000))
+    truncated = tmp_path / "truncated.bag"
+    truncated.write_bytes(b"#ROSBAG V2.0\n" + rng.bytes(300))
+    for bad in (garbage, ros2, truncated):
+        with pytest.raises(BagError, match=f"bag {bad} "):
+            BagCamera(bad, DEPTH, INFO)
+        with pytest.raises(BagError, match=f"bag {bad} "):
+            read_bag(bad)

@@ -60,7 +60,9 @@ def test_cli_teacher_runs_end_to_end(tmp_path, capsys):
 def test_every_method_trains_and_checkpoints(tmp_path, method):
     summary = TeacherRun(tiny(tmp_path, method=method)).run()
     assert summary["steps"] == 64
-    assert (tmp_path / "box_push" / method / "seed0" / "last.safetensors").is_file()
+    last = tmp_path / "box_push" / method / "seed0" / "last.safetensors"
+    assert last.is_file()
+    assert last.stat().st_mode & 0o777 == 0o644  # an ordinary file, not mkstemp's 0600
 
 
 def test_resume_restores_counters_hash_and_normalisers_exactly(tmp_path):
