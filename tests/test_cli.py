@@ -49,3 +49,29 @@ def test_console_script_help_lists_working_stages():
     ).stdout
     for stage in ("tasks", "sim-demo", "teacher", "collect", "distill", "deploy"):
         assert stage in out, stage
+
+
+def test_sigterm_while_the_modules_load_ends_in_one_line():
+    """The console script catches SIGTERM before it imports torch, MuJoCo and LeRobot."""
+    import signal
+    import time
+    from pathlib import Path
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", "teacher", "--help"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    status = Path(f"/proc/{proc.pid}/status")
+    deadline = time.time() + 30
+    caught = 0
+    while time.time() < deadline and proc.poll() is None:  # until SIGTERM has a handler
+        line = next(x for x in status.read_text().splitlines() if x.startswith("SigCgt:"))
+        caught = int(line.split()[1], 16)
+        if caught & (1 << (signal.SIGTERM - 1)):
+            break
+        time.sleep(0.005)
+    assert caught & (1 << (signal.SIGTERM - 1)), "the handler was never installed"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert err.strip() == "pipeline: SIGTERM: stopped"
