@@ -8,6 +8,7 @@ import tyro
 
 from pipeline.deploy.run import DeployConfig
 from pipeline.distill.collect import CollectConfig
+from pipeline.distill.export import ExportConfig
 from pipeline.distill.train import DistillConfig
 from pipeline.sim.demo import SimDemoConfig
 from pipeline.teacher.train import TeacherConfig
@@ -51,6 +52,13 @@ def distill(cfg: Annotated[DistillConfig, tyro.conf.arg(name="")]) -> None:
     run_distill(cfg)
 
 
+def export(cfg: Annotated[ExportConfig, tyro.conf.arg(name="")]) -> None:
+    """Write the student as ONNX (normalisation inside) beside its checkpoint; check both agree."""
+    from pipeline.distill.export import run_export
+
+    run_export(cfg)
+
+
 def deploy(cfg: Annotated[DeployConfig, tyro.conf.arg(name="")]) -> None:
     """Run the 10 Hz control loop: the student (or --replay) on the simulated rig (--dry-run)."""
     from pipeline.deploy.run import run_deploy
@@ -67,6 +75,7 @@ def main(argv: list[str] | None = None) -> None:
             "teacher": teacher,
             "collect": collect,
             "distill": distill,
+            "export": export,
             "deploy": deploy,
         },
         description="Sim-to-real pipeline for a LEAP hand on an xArm (ContactExplorer).",

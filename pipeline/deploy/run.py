@@ -13,7 +13,7 @@ import signal
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pipeline.config import check_finite, output_folder
 from pipeline.deploy.hardware import HardwareConfig, HardwareRig
@@ -46,6 +46,9 @@ class DeployConfig:
     hardware: Path | None = None  # YAML of the real devices (see pipeline/deploy/hardware.py)
     task: str = DEFAULT_TASK
     student: Path | None = None  # checkpoint; default: the newest student of --task
+    # torch: the safetensors checkpoint; onnx: the `pipeline export` graph beside it (a
+    # --student ending in .onnx implies it), run by ONNX Runtime.
+    runtime: Literal["torch", "onnx"] = "torch"
     students_root: Path = Path("data/students")
     replay: Path | None = None  # a LeRobot dataset: send its episode's actions, not the student's
     episode: int = 0  # which episode of --replay
@@ -99,7 +102,14 @@ def _student_source(cfg: DeployConfig, task: Task) -> tuple[PolicySource, Path, 
         if cfg.student is not None
         else latest_student(task.name, cfg.students_root)
     )
-    student, meta = load_student(path)
+    if cfg.runtime == "onnx" or path.suffix == ".onnx":
+        from pipeline.distill.export import OnnxStudent
+
+        path = path.with_suffix(".onnx")
+        student: Student | OnnxStudent = OnnxStudent(path, threads=cfg.tuning.torch_threads)
+        meta = student.meta
+    else:
+        student, meta = load_student(path)
     if meta.get("task", task.name) != task.name:
         raise CheckpointError(
             f"{path} is a student for {meta['task']!r}, not {task.name!r}; pass --task "
