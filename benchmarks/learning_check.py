@@ -38,8 +38,7 @@ def run(args: argparse.Namespace, out: Path) -> tuple[list[dict], dict[str, floa
     run_dir = out / "box_push" / args.method / f"seed{args.seed}"
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     curve = [{k: r[k] for k in ("step", *KEYS)} for r in rows if KEYS[0] in r]
-    sys.path.insert(0, str(Path(__file__).parent))
-    from teacher_comparison import box_push_success_by_start
+    from pipeline.teacher.report import box_push_success_by_start
 
     left, right = box_push_success_by_start(run_dir / "best.safetensors")
     return curve, {"-x": left, "+x": right}

@@ -11,6 +11,8 @@ from pipeline.distill.collect import CollectConfig
 from pipeline.distill.export import ExportConfig
 from pipeline.distill.train import DistillConfig
 from pipeline.sim.demo import SimDemoConfig
+from pipeline.teacher.report import ReportConfig
+from pipeline.teacher.sweep import SweepConfig
 from pipeline.teacher.train import TeacherConfig
 
 
@@ -36,6 +38,20 @@ def teacher(cfg: Annotated[TeacherConfig, tyro.conf.arg(name="")]) -> None:
     from pipeline.teacher.train import run_teacher
 
     run_teacher(cfg)
+
+
+def sweep(cfg: Annotated[SweepConfig, tyro.conf.arg(name="")]) -> None:
+    """A grid of teacher runs on Ray (local or a cluster); finished runs skipped, others resumed."""
+    from pipeline.teacher.sweep import run_sweep
+
+    run_sweep(cfg)
+
+
+def report(cfg: Annotated[ReportConfig, tyro.conf.arg(name="")]) -> None:
+    """The paper's tables (Markdown, CSV, LaTeX) and learning curves from a folder of runs."""
+    from pipeline.teacher.report import run_report
+
+    run_report(cfg)
 
 
 def collect(cfg: Annotated[CollectConfig, tyro.conf.arg(name="")]) -> None:
@@ -73,6 +89,8 @@ def main(argv: list[str] | None = None) -> None:
             "tasks": tasks,
             "sim-demo": sim_demo,
             "teacher": teacher,
+            "sweep": sweep,
+            "report": report,
             "collect": collect,
             "distill": distill,
             "export": export,

@@ -1,0 +1,112 @@
+"""`pipeline sweep` on a local Ray and `pipeline report` on its folder."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from pipeline.teacher.report import ReportConfig, curve_band, find_runs, group_rows, make_report
+from pipeline.teacher.sweep import SweepConfig, SweepError, option_flags, plan, run_sweep
+
+TINY = ("num-envs=2", "total-steps=64", "eval-envs=1", "ppo.hidden=16", "ppo.epochs=1",
+        "ppo.minibatches=1")  # fmt: skip
+
+
+def test_a_tiny_sweep_runs_skips_what_finished_and_resumes_what_did_not(tmp_path, capsys):
+    cfg = SweepConfig(
+        tasks=("box_push",), methods=("tr", "contact_explorer"), seeds=(0,), set=TINY,
+        out=tmp_path, num_cpus=2, progress=False, report=False,
+    )  # fmt: skip
+    summary = run_sweep(cfg)
+    assert summary["new"] == 2 and summary["failed"] == []
+    for m in ("tr", "contact_explorer"):
+        assert (tmp_path / "box_push" / m / "seed0" / "summary.json").is_file()
+    # A killed run: its checkpoint is there, its summary not. A new seed joins the grid.
+    (tmp_path / "box_push" / "tr" / "seed0" / "summary.json").unlink()
+    grown = SweepConfig(**{**vars(cfg), "seeds": (0, 1), "methods": ("tr",), "report": True})
+    summary = run_sweep(grown)
+    assert (summary["finished"], summary["unfinished"], summary["new"]) == (0, 1, 1)
+    assert summary["failed"] == []
+    log = (tmp_path / "logs" / "box_push" / "tr" / "seed0.log").read_text()
+    assert "--resume" in log.splitlines()[0]
+    out = capsys.readouterr().out
+    assert "report: 3 runs" in out and str(tmp_path / "report.md") in out
+    again = run_sweep(grown)
+    assert again["finished"] == 2 and again["new"] == again["unfinished"] == 0
+
+
+def test_a_failing_run_is_reported_and_does_not_stop_the_others(tmp_path, capsys):
+    cfg = SweepConfig(
+        tasks=("box_push",), methods=("tr",), seeds=(0, 1), out=tmp_path, num_cpus=2,
+        set=(*TINY, "ppo.clip=-1"), progress=False, report=False,
+    )  # fmt: skip
+    summary = run_sweep(cfg)
+    assert len(summary["failed"]) == 2
+    assert "--ppo.clip: -1 is outside" in capsys.readouterr().out
+
+
+def test_sweep_files_and_flags_make_the_grid(tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_text(
+        'out = "x"\ntasks = ["box_push"]\nmethods = ["tr", "hac"]\nseeds = [1, 2]\n'
+        "[options]\nnum-envs = 8\nstagger-starts = false\n"
+        '[variants.ent]\n"ppo.entropy-coef" = 0.01\n'
+    )
+    out, runs = plan(SweepConfig(file=f))
+    assert str(out) == "x" and len(runs) == 8
+    ent = [r for r in runs if r.variant == "ent"]
+    assert len(ent) == 4 and ent[0].options["ppo.entropy-coef"] == 0.01
+    assert option_flags(ent[0].options) == [
+        "--num-envs", "8", "--no-stagger-starts", "--ppo.entropy-coef", "0.01"
+    ]  # fmt: skip
+    _, runs = plan(SweepConfig(file=f, seeds=(5,), set=("num-envs=4",)))
+    assert {r.seed for r in runs} == {5} and runs[0].options["num-envs"] == "4"
+    for bad, msg in [
+        (SweepConfig(file=tmp_path / "none.toml"), "no sweep file"),
+        (SweepConfig(tasks=("nope",), methods=("tr",), seeds=(0,)), "unknown task"),
+        (SweepConfig(tasks=("box_push",), methods=("nope",), seeds=(0,)), "unknown method"),
+        (SweepConfig(tasks=("box_push",), methods=("tr",), seeds=(0,), set=("seed=3",)), "per run"),
+    ]:
+        with pytest.raises((SweepError, ValueError), match=msg):
+            plan(bad)
+
+
+def _fake_run(root, variant, method, seed, evals, total=1000, finished=True, stopped=False):
+    d = root / variant / "box_push" / method / f"seed{seed}"
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps({"task": "box_push", "method": method,
+                                               "seed": seed, "total_steps": total}))  # fmt: skip
+    (d / "metrics.jsonl").write_text(
+        "".join(json.dumps({"step": s, "eval_success": v}) + "\n" for s, v in evals)
+    )
+    if finished:
+        steps = evals[-1][0]
+        (d / "summary.json").write_text(json.dumps({"steps": steps, "stopped_at_success": stopped}))
+
+
+def test_report_gives_the_exact_figures(tmp_path):
+    _fake_run(tmp_path, "", "a", 0, [(0, 0.0), (400, 0.5), (800, 0.75), (1000, 0.75)])
+    _fake_run(tmp_path, "", "a", 1, [(0, 0.0), (400, 0.25), (600, 1.0)], stopped=True)
+    _fake_run(tmp_path, "", "a", 2, [(0, 0.0), (200, 0.5)], finished=False)  # before 40%
+    _fake_run(tmp_path, "v", "a", 0, [(0, 0.1), (1000, 0.2)])
+    runs = find_runs(tmp_path)
+    assert [(r.variant, r.seed) for r in runs] == [("", 0), ("", 1), ("", 2), ("v", 0)]
+    rows = {r["variant"]: r for r in group_rows(runs)}
+    a = rows[""]
+    assert (a["runs"], a["finished"]) == (3, 2)
+    assert a["best_mean"] == pytest.approx((0.75 + 1.0 + 0.5) / 3)
+    assert a["at40_mean"] == pytest.approx((0.5 + 0.25) / 2) and a["at40_n"] == 2
+    assert a["steps70_mean"] == pytest.approx((800 + 600) / 2) and a["steps70_reached"] == 2
+    assert rows["v"]["best_std"] is None
+    # Curves: the stopped run holds 1.0 to the budget, the unfinished one stops at its end.
+    steps, mean, _, count = curve_band(runs[:3])
+    assert list(steps) == [0, 200, 400, 600, 800, 1000]
+    assert list(count) == [3, 3, 2, 2, 2, 2]
+    assert mean[-1] == pytest.approx((0.75 + 1.0) / 2)
+    rep = make_report(ReportConfig(dir=tmp_path, by_start=False))
+    md = (tmp_path / "report.md").read_text()
+    assert "| - | box_push | a | 3 (2) | 75.0 ± 25.0 | 37.5 ± 17.7 | 0.00M (2/3) |" in md
+    assert (tmp_path / "report.tex").read_text().startswith(r"\begin{tabular}")
+    assert (tmp_path / "curves_box_push.png").stat().st_size > 1000
+    assert rep["runs"] == 4
