@@ -5,10 +5,12 @@ Replay therefore puts the rig in frame 0's state, sends actions 0 .. T-2 at the 
 compares the object's pose at control step T-1 with frame T-1's: a check that the real-time
 rig, the deploy action path and the safety layer reproduce what training simulated.
 
-What the dataset does not store is recovered where it can be: the goal and singulation's fixed
-books (MuJoCo mocap bodies) from frame 0's privileged observation. Domain-randomised physics
-(collection randomises friction, masses, sizes and gains per episode) is not recorded at all,
-so replays of collected episodes diverge by as much as those parameters matter.
+The episode's domain-randomised physics (friction, masses, sizes, gains: `sim.model`, recorded
+by `pipeline collect`) is written into the rig's model first, so a randomised episode replays
+as exactly as an unrandomised one. Datasets from before that feature replay with the nominal
+physics and diverge by as much as the draw mattered (the report says so). What the dataset
+does not store is recovered where it can be: the goal and singulation's fixed books (MuJoCo
+mocap bodies) from frame 0's privileged observation.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ class RecordedEpisode:
     qpos: np.ndarray  # (T, nq) MuJoCo positions
     qvel: np.ndarray  # (T, nv) MuJoCo velocities
     privileged: np.ndarray | None = None  # (T, P) teacher observation, for goal and clutter
+    model_params: np.ndarray | None = None  # (D,) the episode's randomised physics, if recorded
     index: int = 0  # episode index in its dataset
     source: str = ""  # the dataset it came from
 
@@ -87,9 +90,18 @@ def load_episode(root: Path, index: int = 0) -> RecordedEpisode:
         qpos=col("sim.qpos"),
         qvel=col("sim.qvel"),
         privileged=None if priv is None else np.asarray(priv, dtype=np.float64),
+        model_params=_first_exact(sub, "sim.model", int(order[0])),
         index=index,
         source=str(root),
     )
+
+
+def _first_exact(sub: Any, name: str, row: int) -> np.ndarray | None:
+    """Row `row` of a float64 column as stored (the numpy format rounds to float32)."""
+    if name not in sub.column_names:
+        return None
+    col = sub.with_format("arrow")[name]
+    return np.asarray(col[row].values.to_numpy(zero_copy_only=False), dtype=np.float64)
 
 
 def privileged_part(task: Task, privileged: np.ndarray, name: str) -> np.ndarray | None:
@@ -139,6 +151,8 @@ class ReplaySource(ActionSource):
 
 def prepare_rig(rig: SimRig, episode: RecordedEpisode) -> None:
     """Put the rig in the episode's first state, frozen until the first action arrives."""
+    if episode.model_params is not None:
+        rig.task.apply_randomized_params(rig.model, episode.model_params)
     scene = start_scene(rig.task, rig.model, episode)
     rig.reset_to(episode.qpos[0], episode.qvel[0], scene["goal"], scene["mocap_pos"], freeze=True)
 
@@ -184,6 +198,7 @@ def replay_report(rig: SimRig, episode: RecordedEpisode, wait_s: float = 0.5) ->
     return {
         "episode": episode.index,
         "dataset": episode.source,
+        "physics": "recorded" if episode.model_params is not None else "nominal (not recorded)",
         "steps": final,
         "final_position_error_m": pos,
         "final_angle_error_deg": ang,

@@ -119,7 +119,10 @@ def _collect(cfg: CollectConfig, task: Task | None) -> dict[str, Any]:
     t = sim.task
     res = sim.reset()
     m0 = sim.models[0]
-    spec = DatasetSpec(1024, res.proprio.shape[1], t.privileged_dim, t.action_dim, m0.nq, m0.nv)
+    spec = DatasetSpec(
+        1024, res.proprio.shape[1], t.privileged_dim, t.action_dim, m0.nq, m0.nv,
+        t.randomized_params(m0).size,
+    )  # fmt: skip
     fps = int(t.cfg.control_hz)
     dt = 1.0 / fps
     writer = EpisodeWriter(
@@ -174,12 +177,16 @@ def _collect(cfg: CollectConfig, task: Task | None) -> dict[str, Any]:
                 b["action"].append(action[i].numpy())
                 b["sim.qpos"].append(sim.datas[i].qpos.copy())
                 b["sim.qvel"].append(sim.datas[i].qvel.copy())
+                b["sim.model"].append(t.randomized_params(sim.models[i]))
             res = sim.step(action)
             frames_total += cfg.num_envs
             for i in np.flatnonzero((res.terminated | res.truncated).numpy()):
                 attempted += 1
                 if bool(res.success[i]) and kept + len(writer.pending) < cfg.episodes:
-                    ep = {k: np.stack(v).astype(np.float32) for k, v in buffers[i].items()}
+                    ep = {
+                        k: np.stack(v).astype(np.float64 if k == "sim.model" else np.float32)
+                        for k, v in buffers[i].items()
+                    }
                     ep["episode_success"] = np.ones((len(ep["action"]), 1), dtype=bool)
                     writer.add_episode(ep)
                     if bar is not None:
@@ -226,4 +233,5 @@ def _empty() -> dict[str, list]:
         "action": [],
         "sim.qpos": [],
         "sim.qvel": [],
+        "sim.model": [],
     }

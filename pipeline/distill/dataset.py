@@ -3,7 +3,9 @@
 Frames hold `observation.point_cloud` (1024, 4) x, y, z, mask from the two fused depth
 cameras, `observation.state` (the robot's joint positions), `observation.privileged` (the
 teacher's state), `action`, `episode_success` and, from simulation, `sim.qpos` / `sim.qvel`
-(the full simulator state, so `pipeline deploy --replay` can restart an episode exactly).
+(the full simulator state, so `pipeline deploy --replay` can restart an episode exactly) and
+`sim.model` (the episode's domain-randomisation draw as the model values it set, float64, the
+same in every frame of an episode, so the replay also runs the episode's physics).
 Only LeRobot writes the files (`LeRobotDataset.create` / `resume`, `add_frame`,
 `save_episode`, `finalize`).
 
@@ -63,21 +65,31 @@ class DatasetSpec:
     action_dim: int
     qpos_dim: int = 0  # the simulator's full state, for exact open-loop replay (0: none)
     qvel_dim: int = 0
+    model_dim: int = 0  # the episode's randomised physics (Task.randomized_params; 0: none)
 
     def features(self) -> dict[str, dict]:
         def f32(*shape):
             return {"dtype": "float32", "shape": shape, "names": None}
 
-        return {
-            "observation.point_cloud": f32(self.num_points, 4),
-            "observation.state": f32(self.state_dim),
-            "observation.privileged": f32(self.privileged_dim),
-            "action": f32(self.action_dim),
-            "episode_success": {"dtype": "bool", "shape": (1,), "names": None},
-        } | (
-            {"sim.qpos": f32(self.qpos_dim), "sim.qvel": f32(self.qvel_dim)}
-            if self.qpos_dim
-            else {}
+        return (
+            {
+                "observation.point_cloud": f32(self.num_points, 4),
+                "observation.state": f32(self.state_dim),
+                "observation.privileged": f32(self.privileged_dim),
+                "action": f32(self.action_dim),
+                "episode_success": {"dtype": "bool", "shape": (1,), "names": None},
+            }
+            | (
+                {"sim.qpos": f32(self.qpos_dim), "sim.qvel": f32(self.qvel_dim)}
+                if self.qpos_dim
+                else {}
+            )
+            | (
+                # float64: a replay must rebuild the physics exactly, not to 1e-7
+                {"sim.model": {"dtype": "float64", "shape": (self.model_dim,), "names": None}}
+                if self.model_dim
+                else {}
+            )
         )
 
 

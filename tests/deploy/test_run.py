@@ -107,10 +107,10 @@ def test_a_student_of_another_task_is_refused(tmp_path):
 # ----- replay ---------------------------------------------------------------------------------
 
 
-def rollout(steps: int, drop_book: bool, seed: int) -> dict[str, np.ndarray]:
-    """One episode of the scripted approach in the batched simulation (no randomisation),
-    recorded as `pipeline collect` records it (state before each action)."""
-    sim = BatchedSim("singulation", 1, seed=seed, threads=1, domain_randomization=False)
+def rollout(steps: int, drop_book: bool, seed: int, dr: bool = False) -> dict[str, np.ndarray]:
+    """One episode of the scripted approach in the batched simulation (domain randomisation
+    with `dr`), recorded as `pipeline collect` records it (state before each action)."""
+    sim = BatchedSim("singulation", 1, seed=seed, threads=1, domain_randomization=dr)
     res = sim.reset()
     d, a = sim.datas[0], sim.task.target_qpos
     if drop_book:  # the book starts tilted in the air: it falls and settles on the shelf
@@ -127,6 +127,7 @@ def rollout(steps: int, drop_book: bool, seed: int) -> dict[str, np.ndarray]:
         frames["priv"].append(res.privileged[0].numpy())
         frames["state"].append(res.proprio[0].numpy())
         res = sim.step(act)
+    params = sim.task.randomized_params(sim.models[0])
     sim.close()
     ep = {k: np.stack(v).astype(np.float32) for k, v in frames.items()}
     return {
@@ -137,6 +138,7 @@ def rollout(steps: int, drop_book: bool, seed: int) -> dict[str, np.ndarray]:
         "episode_success": np.ones((steps, 1), bool),
         "sim.qpos": ep["sim.qpos"],
         "sim.qvel": ep["sim.qvel"],
+        "sim.model": np.repeat(params[None], steps, axis=0),
     }
 
 
@@ -183,6 +185,38 @@ def test_replay_reproduces_a_recorded_episode(dataset, tmp_path, capsys):
     bag = read_bag(tmp_path / "replay" / "bag")
     sent = np.stack([m.data for _, m in bag["/deploy/action"]])
     np.testing.assert_allclose(sent, episode.actions[:-1], atol=1e-6)
+
+
+def test_a_randomised_episode_replays_with_its_recorded_physics(tmp_path):
+    """Collection randomises friction, masses, sizes and gains; the dataset records the draw
+    (`sim.model`) and the replay rebuilds it. Without it the same episode replays with the
+    nominal physics, and the falling book lands elsewhere."""
+    ep = rollout(16, True, seed=3, dr=True)
+    errors = {}
+    for recorded in (True, False):
+        root = tmp_path / f"dr-{recorded}"
+        spec = DatasetSpec(
+            1024, 23, ep["observation.privileged"].shape[1], 22, ep["sim.qpos"].shape[1],
+            ep["sim.qvel"].shape[1], ep["sim.model"].shape[1] if recorded else 0,
+        )  # fmt: skip
+        writer = EpisodeWriter(root, f"local/{root.name}", spec, 10, "singulation", {"task": "x"})
+        writer.add_episode(ep)
+        writer.flush()
+        episode = load_episode(root, 0)
+        assert (episode.model_params is not None) == recorded
+        if recorded:
+            np.testing.assert_array_equal(episode.model_params, ep["sim.model"][0])  # float64
+        cfg = DeployConfig(
+            dry_run=True, replay=root, out=tmp_path / f"replay-{recorded}",
+            sim=SimRigConfig(camera_noise=False),
+        )  # fmt: skip
+        rep = run_deploy(cfg)["replay"]
+        assert rep["physics"] == ("recorded" if recorded else "nominal (not recorded)")
+        if rep["commands_off_schedule"]:
+            pytest.skip("the loop was late on this busy machine: replay cannot be exact")
+        errors[recorded] = rep["final_position_error_m"]
+    assert errors[True] < 0.002  # as close as an unrandomised replay
+    assert errors[False] > 2 * errors[True]
 
 
 def test_replay_of_a_missing_episode_says_what_exists(dataset, tmp_path):

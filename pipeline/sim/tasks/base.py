@@ -535,6 +535,47 @@ class Task(ABC):
         model.actuator_biasprm[:, 1] = base.actuator_biasprm[:, 1] * k
         return s
 
+    def _randomized_fields(self) -> list[tuple[str, np.ndarray, int | None]]:
+        """(model array, rows, column or None) that `randomize_copy` and `setup_copy` write."""
+        tg, tb = self.target_geoms, np.array([self.target_body])
+        allg, allu = np.arange(self.model.ngeom), np.arange(self.model.nu)
+        return [
+            ("geom_friction", allg, 0), ("geom_size", tg, None), ("geom_rbound", tg, None),
+            ("geom_aabb", tg, None), ("geom_pos", tg, None), ("body_mass", tb, None),
+            ("body_inertia", tb, None), ("actuator_gainprm", allu, 0),
+            ("actuator_biasprm", allu, 1),
+        ]  # fmt: skip
+
+    def randomized_params(self, model: mujoco.MjModel) -> np.ndarray:
+        """One copy's randomised physics, flat (float64): every value domain randomisation and
+        `setup_copy` set. Datasets record it so that a replay rebuilds the episode's physics."""
+        parts = []
+        for name, rows, col in self._randomized_fields():
+            arr = getattr(model, name)[rows]
+            parts.append((arr if col is None else arr[:, col]).ravel())
+        return np.concatenate(parts).astype(np.float64)
+
+    def apply_randomized_params(self, model: mujoco.MjModel, values: np.ndarray) -> None:
+        """Write `randomized_params`' values (of a copy of this task) into `model`."""
+        values = np.asarray(values, dtype=np.float64).ravel()
+        want = self.randomized_params(model).size
+        if values.size != want:
+            raise ValueError(
+                f"recorded physics has {values.size} values; this scene needs {want} "
+                "(a dataset of another task or robot model?)"
+            )
+        k = 0
+        for name, rows, col in self._randomized_fields():
+            arr = getattr(model, name)
+            shape = arr[rows].shape if col is None else arr[rows, col].shape
+            n = int(np.prod(shape))
+            chunk = values[k : k + n].reshape(shape)
+            if col is None:
+                arr[rows] = chunk
+            else:
+                arr[rows, col] = chunk
+            k += n
+
     def setup_copy(
         self,
         base: mujoco.MjModel,
