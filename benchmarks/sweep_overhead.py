@@ -34,12 +34,16 @@ def main() -> None:
     opts = ["--num-envs", str(args.num_envs), "--total-steps", str(args.total_steps)]
     py = [sys.executable, "-m", "pipeline.cli"]
     with tempfile.TemporaryDirectory() as tmp:
-        direct = timed([*py, "teacher", "--task", "box_push", "--seed", "0", "--threads",
-                        str(args.threads), "--out", f"{tmp}/direct", "--no-progress", *opts])  # fmt: skip
+        direct = timed([
+            *py, "teacher", "--task", "box_push", "--seed", "0", "--threads", str(args.threads),
+            "--out", f"{tmp}/direct", "--no-progress", *opts,
+        ])  # fmt: skip
         sets = [f"num-envs={args.num_envs}", f"total-steps={args.total_steps}"]
-        swept = timed([*py, "sweep", "--tasks", "box_push", "--methods", "contact_explorer",
-                       "--seeds", "0", "--threads", str(args.threads), "--out", f"{tmp}/sweep",
-                       "--no-progress", "--no-report", "--set", *sets])  # fmt: skip
+        swept = timed([
+            *py, "sweep", "--tasks", "box_push", "--methods", "contact_explorer", "--seeds", "0",
+            "--threads", str(args.threads), "--out", f"{tmp}/sweep", "--no-progress",
+            "--no-report", "--set", *sets,
+        ])  # fmt: skip
     ratio = swept / direct
     print(
         f"box_push teacher, {args.total_steps:,} steps: direct {direct:.1f} s, through the sweep "
