@@ -144,7 +144,19 @@ class HardwareConfig:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"hardware file {path} not found")
-        raw = yaml.safe_load(path.read_text()) or {}
+        try:
+            raw = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise ValueError(f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
+        if not isinstance(raw, dict):
+            raise ValueError(f"{path}: expected a mapping of xarm, hand, cameras")
+        try:
+            return HardwareConfig._from_dict(raw, path)
+        except TypeError as e:  # an unknown field in one of the sections
+            raise ValueError(f"{path}: {e}") from None
+
+    @staticmethod
+    def _from_dict(raw: dict, path: Path) -> HardwareConfig:
         known = {"xarm", "hand", "cameras", "rig", "mask_hsv_low", "mask_hsv_high"}
         unknown = set(raw) - known
         if unknown:

@@ -174,23 +174,25 @@ def _deploy(
         stop_on_success=cfg.stop_on_success and episode is None,
         tuning=cfg.tuning,
     )
+    # The hardware file is checked before any folder is made or device touched.
+    hardware = None if cfg.hardware is None else HardwareConfig.from_yaml(cfg.hardware)
     out = cfg.out_dir()
     with output_folder(out):  # checked writable first; removed again if the run fails empty
         result, recorder, replay, loop_cfg, bag, stop_signal = _run_loop(
-            cfg, task, episode, source, history, loop_cfg, out, early
+            cfg, task, episode, source, history, loop_cfg, out, early, hardware
         )
     return _report(
         cfg, task, episode, student_path, result, recorder, replay, loop_cfg, bag, out, stop_signal
     )
 
 
-def _run_loop(cfg, task, episode, source, history, loop_cfg, out, early):
+def _run_loop(cfg, task, episode, source, history, loop_cfg, out, early, hardware):
     """The rig, the loop, the run (the signals of `early` that came before it stop it at once)."""
     if cfg.dry_run:
         rig: SimRig | HardwareRig = SimRig(task, cfg.sim, cfg.safety)
     else:
-        assert cfg.hardware is not None
-        rig = HardwareRig(HardwareConfig.from_yaml(cfg.hardware), task, cfg.safety)
+        assert hardware is not None
+        rig = HardwareRig(hardware, task, cfg.safety)
     bag = out / "bag"
     with rig:
         if episode is not None:

@@ -359,6 +359,22 @@ def test_hardware_file_is_read_and_checked(tmp_path):
         HardwareConfig.from_yaml(bad)
     with pytest.raises(FileNotFoundError):
         HardwareConfig.from_yaml(tmp_path / "none.yaml")
+    bad.write_text("xarm: {ip: [unclosed\n")
+    with pytest.raises(ValueError, match=f"{bad} is not valid YAML"):
+        HardwareConfig.from_yaml(bad)
+    bad.write_text("xarm: {ip: x, speed_of_light: 3}\ncameras: [{name: a, serial: '1'}]\n")
+    with pytest.raises(ValueError, match="speed_of_light"):
+        HardwareConfig.from_yaml(bad)
+    # deploy reads the file before it makes its output folder or touches a device
+    from pipeline.cli import main
+    from pipeline.distill.student import Student, save_student
+
+    student = tmp_path / "student.safetensors"
+    save_student(student, Student(), {"task": "singulation"})
+    out = tmp_path / "runs" / "r"
+    with pytest.raises(ValueError, match="speed_of_light"):
+        main(["deploy", "--hardware", str(bad), "--student", str(student), "--out", str(out)])
+    assert not (tmp_path / "runs").exists()
 
 
 def test_the_hardware_robot_sends_only_safe_targets():
