@@ -8,6 +8,7 @@ Everything is batched torch: the same code runs on CPU or GPU tensors.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -30,7 +31,8 @@ class PPOConfig:
     clip: float = 0.2
     value_clip: float = 0.2
     value_coef: float = 1.0
-    entropy_coef: float = 0.0
+    # Entropy bonus weight; None: the task's (`Task.ppo_entropy_coef`: 0 but on Box Push).
+    entropy_coef: float | None = None
     lr: float = 5e-4
     lr_min: float = 1e-5
     lr_max: float = 2e-3
@@ -137,7 +139,10 @@ class PPO:
     """The learner: owns the actor-critic, its optimiser and the adaptive learning rate."""
 
     def __init__(self, obs_dim: int, action_dim: int, num_envs: int, cfg: PPOConfig | None = None):
-        self.cfg = cfg = cfg or PPOConfig()
+        cfg = cfg or PPOConfig()
+        if cfg.entropy_coef is None:  # no task to ask: none
+            cfg = dataclasses.replace(cfg, entropy_coef=0.0)
+        self.cfg = cfg
         self.model = ActorCritic(obs_dim, action_dim, cfg)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.lr = cfg.lr

@@ -238,7 +238,10 @@ class TeacherRun:
         from pipeline.sim.batch import BatchedSim
         from pipeline.teacher.bonuses import METHODS, explore_context, make_bonus
 
-        get_task_class(cfg.task)  # clear error on a wrong task name before any work
+        task_cls = get_task_class(cfg.task)  # clear error on a wrong task name before any work
+        if cfg.ppo.entropy_coef is None:  # the task's (recorded resolved in config.json)
+            ppo = dataclasses.replace(cfg.ppo, entropy_coef=task_cls.ppo_entropy_coef)
+            cfg = dataclasses.replace(cfg, ppo=ppo)
         if cfg.method not in METHODS:
             raise ValueError(f"unknown method {cfg.method!r}; choose from {', '.join(METHODS)}")
         check_writable(cfg.out)  # before any simulation is built

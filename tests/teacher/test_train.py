@@ -246,3 +246,17 @@ def test_a_run_stops_once_an_evaluation_reaches_stop_success(tmp_path):
     assert full["steps"] == 128 and not full["stopped_at_success"]
     with pytest.raises(ValueError, match="stop-success"):
         tiny(tmp_path, stop_success=1.5)
+
+
+def test_the_entropy_bonus_is_the_tasks_unless_given(tmp_path, monkeypatch):
+    import dataclasses
+
+    from pipeline.sim.tasks.box_push import BoxPush
+
+    monkeypatch.setattr(BoxPush, "ppo_entropy_coef", 0.02)
+    run = TeacherRun(tiny(tmp_path / "a"))
+    assert run.cfg.ppo.entropy_coef == run.ppo.cfg.entropy_coef == 0.02
+    run.run()
+    assert json.loads((run.dir / "config.json").read_text())["ppo"]["entropy_coef"] == 0.02
+    given = dataclasses.replace(SMALL_PPO, entropy_coef=0.0)
+    assert TeacherRun(tiny(tmp_path / "b", ppo=given)).ppo.cfg.entropy_coef == 0.0

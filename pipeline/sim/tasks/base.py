@@ -181,6 +181,8 @@ class Task(ABC):
     name: ClassVar[str]
     description: ClassVar[str]
     Config: ClassVar[type[TaskConfig]] = TaskConfig
+    # The teacher's PPO entropy bonus on this task, when `--ppo.entropy-coef` is not given.
+    ppo_entropy_coef: ClassVar[float] = 0.0
 
     # Filled by subclasses in `build`.
     target_shape: ObjectShape

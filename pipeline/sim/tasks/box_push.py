@@ -87,6 +87,11 @@ class BoxPush(Task):
     cfg: BoxPushConfig
     action_dim = BallController.action_dim
     arena = 6.0
+    # Without an entropy bonus the policy's std collapses (entropy 2.4 -> 0 by 2M steps) on
+    # whichever start it solves first, and on some fresh seeds it never finds the other one.
+    # 0.01 is the candidate (issue 22: it solved both starts on seeds 42 and 43, where 0.0
+    # solved one), not yet the default: on seed 7 it delays learning past 0.55M steps.
+    ppo_entropy_coef = 0.0
 
     def build_spec(self) -> mujoco.MjSpec:
         cfg = self.cfg
