@@ -118,10 +118,19 @@ def record(task: str, steps: int | None = None, num_envs: int = 2, seed: int = 0
         sim.close()
 
 
+# ContactExplorer's energy score sums kernel terms behind an occlusion mask, a step function
+# of the finger's position: a float-level difference upstream (another host's SIMD path: on an
+# AMD EPYC host everything else agrees to 1e-6 while one copy's score moves by 8.8e-4 relative
+# at Box Push's step 22, on f02ec7f as on later commits) flips single points. A behaviour change
+# moves it by far more.
+TOLERANCES = {"bonus/energy_score": (5e-3, 1e-4)}
+
+
 def compare(
     ref: dict[str, np.ndarray], new: dict[str, np.ndarray], rtol: float = 1e-4, atol: float = 1e-5
 ) -> list[str]:
-    """Human-readable differences (empty when the trajectories agree)."""
+    """Human-readable differences (empty when the trajectories agree); `TOLERANCES` widen
+    the bounds of the outputs that are step functions of the state."""
     problems = []
     for k in sorted(set(ref) | set(new)):
         if k not in new or k not in ref:
@@ -131,7 +140,8 @@ def compare(
         if a.shape != b.shape:
             problems.append(f"{k}: shape {b.shape}, reference {a.shape}")
             continue
-        bad = ~np.isclose(b, a, rtol=rtol, atol=atol, equal_nan=True)
+        rt, at = TOLERANCES.get(k, (rtol, atol))
+        bad = ~np.isclose(b, a, rtol=rt, atol=at, equal_nan=True)
         if bad.any():
             t = int(np.argwhere(bad)[0][0])
             err = float(np.nanmax(np.abs(b - a)))
