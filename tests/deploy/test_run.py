@@ -206,17 +206,29 @@ def test_a_randomised_episode_replays_with_its_recorded_physics(tmp_path):
         assert (episode.model_params is not None) == recorded
         if recorded:
             np.testing.assert_array_equal(episode.model_params, ep["sim.model"][0])  # float64
+            # The rig the replay runs on gets exactly the collection copy's physics.
+            from pipeline.deploy.replay import prepare_rig
+            from pipeline.deploy.robot import SimRig
+            from pipeline.deploy.safety import SafetyConfig
+            from pipeline.sim.tasks import make_task
+
+            rig = SimRig(make_task("singulation"), SimRigConfig(camera_noise=False), SafetyConfig())
+            nominal = rig.task.randomized_params(rig.model)
+            assert not np.array_equal(nominal, ep["sim.model"][0])
+            prepare_rig(rig, episode)
+            np.testing.assert_array_equal(rig.task.randomized_params(rig.model), ep["sim.model"][0])
         cfg = DeployConfig(
             dry_run=True, replay=root, out=tmp_path / f"replay-{recorded}",
             sim=SimRigConfig(camera_noise=False),
         )  # fmt: skip
         rep = run_deploy(cfg)["replay"]
         assert rep["physics"] == ("recorded" if recorded else "nominal (not recorded)")
-        if rep["commands_off_schedule"]:
-            pytest.skip("the loop was late on this busy machine: replay cannot be exact")
-        errors[recorded] = rep["final_position_error_m"]
-    assert errors[True] < 0.002  # as close as an unrandomised replay
-    assert errors[False] > 2 * errors[True]
+        if rep["commands_off_schedule"] == 0:  # a late loop cannot replay exactly
+            errors[recorded] = rep["final_position_error_m"]
+    if True in errors:
+        assert errors[True] < 0.002  # as close as an unrandomised replay
+    if len(errors) == 2:
+        assert errors[False] > 2 * errors[True]
 
 
 def test_replay_of_a_missing_episode_says_what_exists(dataset, tmp_path):
