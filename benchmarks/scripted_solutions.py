@@ -1,11 +1,11 @@
 """Scripted solutions on the current robot model: how often each reaches its goal.
 
 A change to the robot or a scene is checked against these before anything is trained on it:
-singulation's press-and-drag and retrieval's hook-and-lift from both of its starts (success
-rates over seeded copies) and the scripted approach
-(share of copies whose palmar keypoints touch the target, with the paper's distance and force
-thresholds). Run it on two checkouts to compare robot models: the figures are the same
-commands on the same seeds.
+singulation's press-and-drag, retrieval's hook-and-lift from both of its starts and the same
+hook-and-lift on tiled retrieval's near-row cubes (success rates over seeded copies) and the
+scripted approach (share of copies whose palmar keypoints touch the target, with the paper's
+distance and force thresholds). Run it on two checkouts to compare robot models: the figures
+are the same commands on the same seeds.
 """
 
 from __future__ import annotations
@@ -72,9 +72,14 @@ def main() -> None:
             rows[f"hook_and_lift/{spec.partition(':')[2] or 'default'}/seed{seed}"] = solved(
                 spec, HookAndLift, args.num_envs, seed, args.threads
             )
+        for slot in range(4):  # tiled retrieval, each near-row slot
+            spec = f"tiled_retrieval:target_slot={slot}"
+            rows[f"hook_and_lift/tiled_slot{slot}/seed{seed}"] = solved(
+                spec, HookAndLift, args.num_envs, seed, args.threads
+            )
         rows[f"approach/seed{seed}"] = approach(args.num_envs, seed, args.threads)
     for name, r in rows.items():
-        print(f"{name:24s} " + "  ".join(f"{k} {v:.3f}" for k, v in r.items()))
+        print(f"{name:34s} " + "  ".join(f"{k} {v:.3f}" for k, v in r.items()))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"num_envs": args.num_envs, "rows": rows}, indent=1))

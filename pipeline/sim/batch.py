@@ -290,6 +290,13 @@ class BatchedSim:
             st["scale"] = torch.from_numpy(self.size_scale).float()[:, None, None]
             self._static_t = st
         r.update(self._static_t)
+        moving = self.task.moving_obstacle_index
+        if len(moving):  # free-body obstacles: their boxes as they are now
+            boxes = r["obstacles"].clone()
+            axes = r.pop("moving_obstacle_axes").reshape(n, len(moving), 3, 3)
+            boxes[:, moving, :3] = r.pop("moving_obstacle_pos").reshape(n, len(moving), 3)
+            boxes[:, moving, 6:] = axes.transpose(2, 3).reshape(n, len(moving), 9)
+            r["obstacles"] = boxes
         ps, vs = self._pose_span, self._vel_span
         r["obj_pose"] = sens[:, ps] if ps else torch.cat([r["obj_pos"], r["obj_quat"]], dim=1)
         r["obj_vel"] = sens[:, vs] if vs else torch.cat([r["obj_linvel"], r["obj_angvel"]], 1)

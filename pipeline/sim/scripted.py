@@ -26,17 +26,25 @@ def _hint(task: Singulation) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
 
 
 def approach_actions(
-    sim: BatchedSim, gain: float = 0.5, press: float = 0.004, standoff: float = 0.05
+    sim: BatchedSim,
+    gain: float = 0.5,
+    press: float = 0.004,
+    standoff: float = 0.05,
+    hint: tuple[np.ndarray, np.ndarray, np.ndarray, int] | None = None,
 ) -> torch.Tensor:
     """(N, 22) actions moving one palmar keypoint onto the aim point, `press` m past the surface.
 
     The keypoint first lines up with the aim point `standoff` m out along the surface normal,
     then moves in along the normal: the fingers never sweep across the scene to get there.
+    `hint`: (object-frame aim point, its outward normal, hand joint targets (16,), keypoint
+    index); singulation has its own (the book's face towards the robot).
     """
     task = sim.task
-    if not isinstance(task, Singulation):
-        raise TypeError(f"the scripted approach is written for singulation, not {task.name}")
-    aim, aim_normal, hand_q, kp = _hint(task)
+    if hint is None:
+        if not isinstance(task, Singulation):
+            raise TypeError(f"approach_actions needs a hint on {task.name} (singulation has one)")
+        hint = _hint(task)
+    aim, aim_normal, hand_q, kp = hint
     ex = sim.explore
     pose = ex["object_pose"].double().numpy()
     kps = ex["keypoints"].double().numpy()[:, kp]
@@ -143,25 +151,39 @@ class HookAndLift:
 
     PRESS = 0.02  # m past the far face the pad is driven: the pressing (and so friction) force
     THUMB = np.array([1.92, 0.36, -0.76, 1.56])  # thumb pad on the near face, beside the middle
+    # A tiled 5 cm cube: the thumb pad 4.7 cm in front of the middle pad and level with it (the
+    # cube's near face above the rim), from a search over the thumb's joints.
+    THUMB_TILED = np.array([1.923, -0.366, 0.009, 0.252])
+    # A tiled cube is pinched once 3 cm up (its near face 1.5 cm above the rim; any later and
+    # its bottom clears the rim and the pad pushes it over the near wall), with the thumb
+    # closing half as far again past its contact pose.
+    TILED_PINCH, TILED_OVERSHOOT = 0.03, 0.5
     SQUEEZE = 0.3  # rad past contact for the middle finger's MCP once pinching
 
     def __init__(self, sim: BatchedSim, gain: float = 0.6, rot_gain: float = 0.5):
         from pipeline.sim.tasks.retrieval import HOOK_HAND, Retrieval
+        from pipeline.sim.tasks.tiled_retrieval import TiledRetrieval
 
         task = sim.task
-        if not isinstance(task, Retrieval):
-            raise TypeError(f"hook-and-lift is written for retrieval, not {task.name}")
+        if not isinstance(task, Retrieval | TiledRetrieval):
+            raise TypeError(f"hook-and-lift is written for (tiled) retrieval, not {task.name}")
+        if isinstance(task, TiledRetrieval) and task.cfg.target_slot >= task.cfg.columns:
+            raise ValueError("hook-and-lift lifts a tiled cube of the near row only")
         self.sim, self.task, self.gain, self.rot_gain = sim, task, gain, rot_gain
+        self.tiled = isinstance(task, TiledRetrieval)
         n = sim.num_envs
         self.phase = np.zeros(n, dtype=int)
         self.count = np.zeros(n, dtype=int)
-        self.half = np.asarray(task.cfg.object_size) / 2
+        self.half = np.asarray(task.target_shape.size) / 2
         self.hook = np.array(HOOK_HAND)
         self.open = self.hook.copy()
         self.open[12:] = (0.3, 0.0, 0.0, 0.0)  # thumb out of the way while the hand goes in
         self.ready = self.hook[12:].copy()
         # Pinch: the thumb closes past its contact pose by as much again as it moved.
-        self.pinch = self.THUMB + (self.THUMB - self.ready)
+        if self.tiled:
+            self.pinch = self.THUMB_TILED + self.TILED_OVERSHOOT * (self.THUMB_TILED - self.ready)
+        else:
+            self.pinch = self.THUMB + (self.THUMB - self.ready)
         # The flange orientation of the default start and the middle pad in the flange frame.
         self.rot, self.pad_in_flange = task.hook_frame(task.model)
 
@@ -173,6 +195,12 @@ class HookAndLift:
         far, top, y = obj[0] + self.half[0], obj[2] + self.half[2], obj[1]
         rest = c.floor_top + self.half[2]  # the object's centre height standing on the floor
         rim, nxt = c.rim, ph
+        if self.tiled:  # the cube's start (under its goal): dragged to the near wall's side
+            goal = self.sim.goal[i, :3]
+            dragged = goal[0] - (c.gap - 0.002)
+        else:  # from the box's middle onto the exit wall (20 mm of clearance)
+            goal = np.array(c.goal)
+            dragged = c.box_center[0] - 0.017
         if ph == 0:
             target = np.array([far - 0.01, y, rim + 0.03])
             nxt = 1 if np.linalg.norm(pad - target) < 0.01 else 0
@@ -181,7 +209,7 @@ class HookAndLift:
             nxt = 2 if k > 4 else 1
         elif ph == 2:
             target = np.array([pad[0] - 0.03, y, top - 0.008])
-            nxt = 3 if obj[0] < c.box_center[0] - 0.017 or k > 10 else 2
+            nxt = 3 if obj[0] < dragged or k > 10 else 2
         elif ph == 3:
             target = np.array([far + 0.012, y, pad[2] + 0.005])
             nxt = 4 if k >= 2 else 3
@@ -191,23 +219,27 @@ class HookAndLift:
         elif ph == 5:
             target = np.array([far + 0.007, y, rim + 0.025])
             nxt = 6 if abs(pad[0] - target[0]) < 0.004 else 5
-        elif ph == 6:
-            target = np.array([far + 0.007, y, rim - 0.07])
-            nxt = 7 if pad[2] < rim - 0.06 or k > 10 else 6
+        elif ph == 6:  # down the gap: the pad a little above the object's middle
+            low = rest + 0.008 if self.tiled else rim - 0.07
+            target = np.array([far + 0.007, y, low])
+            nxt = 7 if pad[2] < low + 0.01 or k > 10 else 6
         elif ph == 7:
             target = np.array([far - self.PRESS, y, pad[2]])
             nxt = 8 if k > 3 else 7
         elif ph == 8:
             target = np.array([far - self.PRESS, y, pad[2] + 0.03])
-            if obj[2] > rest + 0.05:
+            # Until the near face is well above the rim (a tiled cube: soon, before the pad
+            # pushes it over the near wall's edge).
+            if obj[2] > rest + (self.TILED_PINCH if self.tiled else 0.05):
                 nxt = 9
             elif obj[2] < rest + 0.004 and k > 6:
                 nxt = 3  # it slipped off: try again
         else:
             hand[5] += self.SQUEEZE
             hand[12:] = self.pinch
-            if ph == 9:
-                target = np.array([far - self.PRESS, y, pad[2] + 0.012])
+            if ph == 9:  # (a tiled cube held where it is while the thumb closes)
+                lift = 0.0 if self.tiled else 0.012
+                target = np.array([far - self.PRESS, y, pad[2] + lift])
                 nxt = 10 if k > 8 else 9
             elif ph == 10:
                 target = np.array([pad[0], y, pad[2] + 0.03])
@@ -216,7 +248,7 @@ class HookAndLift:
                 elif obj[2] < rest + 0.01:
                     nxt = 3  # dropped it
             else:
-                target = pad + (np.array(c.goal) - obj)
+                target = pad + (goal - obj)
         if nxt != ph:
             self.phase[i], self.count[i] = nxt, 0
         return target, hand
@@ -242,3 +274,7 @@ class HookAndLift:
             # Joint targets relative to the commanded ones (the measured joints lag and sag).
             acts[i, 6:] = np.clip((hand - hand_now[i]) / cfg.hand_scale, -1, 1)
         return torch.as_tensor(acts, dtype=torch.float32)
+
+
+TILED_PINCH = 0.045
+TILED_OVERSHOOT = 0.3

@@ -221,7 +221,7 @@ class Task(ABC):
         """
         kp = self.keypoint_site_names()
         target = ("XBODY", "target")
-        return {
+        groups = {
             "kp_pos": [("FRAMEPOS", "SITE", s) for s in kp],
             "kp_normal": [("FRAMEZAXIS", "SITE", s) for s in kp],
             "obj_pos": [("FRAMEPOS", *target)],
@@ -230,6 +230,13 @@ class Task(ABC):
             "obj_linvel": [("FRAMELINVEL", *target)],
             "obj_angvel": [("FRAMEANGVEL", *target)],
         }
+        moving = self.moving_obstacle_geoms()
+        if moving:  # their boxes every step: (B_m, 3) centres and (3 B_m, 3) axes (rows)
+            groups["moving_obstacle_pos"] = [("FRAMEPOS", "GEOM", g) for g in moving]
+            groups["moving_obstacle_axes"] = [
+                (f"FRAME{a}AXIS", "GEOM", g) for g in moving for a in "XYZ"
+            ]
+        return groups
 
     def add_sensors(self, spec: mujoco.MjSpec) -> None:
         """Add the sensors of `sensor_groups` to the scene, named `<key>/<j>`."""
@@ -299,6 +306,11 @@ class Task(ABC):
         self.obstacle_geom_ids = np.array(
             [model.geom(n).id for n in self.obstacle_geoms()], dtype=np.int64
         )
+        names = self.obstacle_geoms()
+        moving = self.moving_obstacle_geoms()
+        if not set(moving) <= set(names):
+            raise ValueError(f"{self.name}: moving obstacles {moving} must be obstacle geoms")
+        self.moving_obstacle_index = np.array([names.index(g) for g in moving], dtype=np.int64)
         self._resolve_sensors(model)
         self.num_sensordata = model.nsensordata
         self._contact_plan = self._plan_contact_sensors(model)
@@ -322,6 +334,11 @@ class Task(ABC):
     @abstractmethod
     def obstacle_geoms(self) -> list[str]:
         """Box geoms that block the approach line (ContactExplorer's occlusion mask)."""
+
+    def moving_obstacle_geoms(self) -> list[str]:
+        """The obstacle geoms that move during an episode (free bodies): their boxes are read
+        every step (sensors); the other obstacles only at a reset."""
+        return []
 
     @property
     def num_fingers(self) -> int:
