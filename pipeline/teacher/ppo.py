@@ -1,6 +1,7 @@
 """PPO for continuous actions over N batched copies (privileged-state teachers).
 
-A Gaussian MLP actor and a separate MLP critic, observation normalisation with running
+A Gaussian MLP actor (its log std one learnt vector, or a second output of the actor: `std`)
+and a separate MLP critic, observation normalisation with running
 statistics, value normalisation, GAE, the clipped surrogate, clipped value loss, an entropy
 bonus and a KL-adaptive learning rate; rollouts of `rollout_steps` steps over all copies.
 Everything is batched torch: the same code runs on CPU or GPU tensors.
@@ -11,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import nn
@@ -39,7 +41,16 @@ class PPOConfig:
     kl_target: float = 0.016  # after each epoch: lr / 1.5 above 2x this KL, x 1.5 below 1/2
     max_grad_norm: float = 1.0
     init_log_std: float = 0.0
+    # The policy's log std: one learnt vector for every state ("shared", the usual Isaac Gym
+    # teachers'), or an output of the actor per state ("state", log std in [-5, 0.5]), so a
+    # state the policy has not solved keeps exploring while a solved one becomes deterministic.
+    # None: the task's (`Task.ppo_std`).
+    std: Literal["shared", "state"] | None = None
     bootstrap_truncated: bool = True  # time-limit ends pay gamma * V(s) instead of zero
+
+
+# Log std range of a state-dependent std (above 1.65, actions in [-1, 1] mostly saturate).
+LOG_STD_RANGE = (-5.0, 0.5)
 
 
 def _mlp(sizes: list[int], out: int) -> nn.Sequential:
@@ -51,25 +62,43 @@ def _mlp(sizes: list[int], out: int) -> nn.Sequential:
 
 
 class ActorCritic(nn.Module):
-    """Gaussian policy with a state-independent log std, a separate value network, and the
-    observation and value normalisers (so one state dict holds everything a policy needs)."""
+    """Gaussian policy, a separate value network, and the observation and value normalisers
+    (so one state dict holds everything a policy needs). The log std is a learnt vector
+    (`std="shared"`) or the actor's second half of outputs (`std="state"`)."""
 
     def __init__(self, obs_dim: int, action_dim: int, cfg: PPOConfig):
         super().__init__()
         self.obs_dim, self.action_dim = obs_dim, action_dim
-        self.actor = _mlp([obs_dim, *cfg.hidden], action_dim)
+        self.state_std = cfg.std == "state"
+        self.init_log_std = float(cfg.init_log_std)
+        self.actor = _mlp([obs_dim, *cfg.hidden], action_dim * (2 if self.state_std else 1))
         self.critic = _mlp([obs_dim, *cfg.hidden], 1)
-        self.log_std = nn.Parameter(torch.full((action_dim,), cfg.init_log_std))
+        if not self.state_std:
+            self.log_std = nn.Parameter(torch.full((action_dim,), cfg.init_log_std))
         self.obs_norm = RunningNorm(obs_dim, clip=5.0)
         self.value_norm = RunningNorm(1, clip=1e6)
-        with torch.no_grad():  # small last layer: near-zero initial actions
+        with torch.no_grad():  # small last layer: near-zero actions, log std near its init
             self.actor[-1].weight.mul_(0.01)
             self.actor[-1].bias.zero_()
 
+    def _policy(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, log std), both (B, A), of normalised observations."""
+        out = self.actor(x)
+        if not self.state_std:
+            return out, self.log_std.expand_as(out)
+        mu, raw = out.split(self.action_dim, dim=-1)
+        return mu, (raw + self.init_log_std).clamp(*LOG_STD_RANGE)
+
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(mean action, normalised value) of raw observations."""
+        mu, _, v = self.forward_all(obs)
+        return mu, v
+
+    def forward_all(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(mean action, log std, normalised value) of raw observations."""
         x = self.obs_norm(obs)
-        return self.actor(x), self.critic(x).squeeze(-1)
+        mu, log_std = self._policy(x)
+        return mu, log_std, self.critic(x).squeeze(-1)
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
@@ -78,18 +107,24 @@ class ActorCritic(nn.Module):
             raise ValueError(
                 f"observation has {obs.shape[-1]} features, policy expects {self.obs_dim}"
             )
-        mu = self.actor(self.obs_norm(obs))
+        mu, log_std = self._policy(self.obs_norm(obs))
         if not deterministic:
-            mu = mu + torch.randn_like(mu) * self.log_std.exp()
+            mu = mu + torch.randn_like(mu) * log_std.exp()
         return mu.clamp(-1.0, 1.0)
 
-    def log_prob(self, mu: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        std = self.log_std.exp()
-        z = (action - mu) / std
-        return (-0.5 * z * z - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+    def log_prob(self, mu: torch.Tensor, log_std: torch.Tensor, action: torch.Tensor):
+        """(B,) log density of actions under N(mu, exp(log_std)^2)."""
+        if not self.state_std:  # the vector itself, broadcast (its gradient summed as ever)
+            log_std = self.log_std
+        z = (action - mu) / log_std.exp()
+        return (-0.5 * z * z - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
-    def entropy(self) -> torch.Tensor:
-        return (self.log_std + 0.5 * math.log(2 * math.pi * math.e)).sum()
+    def entropy(self, log_std: torch.Tensor) -> torch.Tensor:
+        """The policy's entropy: the mean over the batch's states of their log stds (B, A)."""
+        c = 0.5 * math.log(2 * math.pi * math.e)
+        if not self.state_std:  # one std for all: the same as every row
+            return (self.log_std + c).sum()
+        return (log_std + c).sum(-1).mean()
 
     def denorm_value(self, v: torch.Tensor) -> torch.Tensor:
         return v * torch.sqrt(self.value_norm.var.float() + 1e-8) + self.value_norm.mean.float()
@@ -106,14 +141,16 @@ class RolloutBuffer:
         self.actions = torch.zeros(t, n, action_dim)
         self.logp = torch.zeros(t, n)
         self.mu = torch.zeros(t, n, action_dim)  # the policy mean the action was drawn around
+        self.log_std = torch.zeros(t, n, action_dim)  # ... and its log std
         self.values = torch.zeros(t, n)  # denormalised
         self.rewards = torch.zeros(t, n)
         self.dones = torch.zeros(t, n)
         self.t = 0
 
-    def add(self, obs, action, logp, value, reward, done, mu) -> None:
+    def add(self, obs, action, logp, value, reward, done, mu, log_std) -> None:
         i = self.t
         self.obs[i], self.actions[i], self.logp[i], self.mu[i] = obs, action, logp, mu
+        self.log_std[i] = log_std
         self.values[i], self.rewards[i], self.dones[i] = value, reward, done.float()
         self.t += 1
 
@@ -142,6 +179,8 @@ class PPO:
         cfg = cfg or PPOConfig()
         if cfg.entropy_coef is None:  # no task to ask: none
             cfg = dataclasses.replace(cfg, entropy_coef=0.0)
+        if cfg.std is None:
+            cfg = dataclasses.replace(cfg, std="shared")
         self.cfg = cfg
         self.model = ActorCritic(obs_dim, action_dim, cfg)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
@@ -150,10 +189,12 @@ class PPO:
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """Sampled (unclipped) action, its log prob, the denormalised value and the mean."""
-        mu, v = self.model(obs)
-        action = mu + torch.randn_like(mu) * self.model.log_std.exp()
-        return action, self.model.log_prob(mu, action), self.model.denorm_value(v), mu
+        """Sampled (unclipped) action, its log prob, the denormalised value, the mean and the
+        log std."""
+        mu, log_std, v = self.model.forward_all(obs)
+        action = mu + torch.randn_like(mu) * log_std.exp()
+        logp = self.model.log_prob(mu, log_std, action)
+        return action, logp, self.model.denorm_value(v), mu, log_std
 
     @torch.no_grad()
     def value(self, obs: torch.Tensor) -> torch.Tensor:
@@ -173,7 +214,7 @@ class PPO:
         actions = buf.actions.reshape(-1, m.action_dim)
         old_logp = buf.logp.reshape(-1)
         old_mu = buf.mu.reshape(-1, m.action_dim)
-        old_log_std = m.log_std.detach().clone()
+        old_log_std = buf.log_std.reshape(-1, m.action_dim)
         adv = adv.reshape(-1)
         total = obs.shape[0]
         mb = max(1, total // cfg.minibatches)
@@ -186,14 +227,14 @@ class PPO:
                 idx = perm[start : start + mb]
                 a = adv[idx]
                 a = (a - a.mean()) / (a.std() + 1e-8)
-                mu, v = m(obs[idx])
-                logp = m.log_prob(mu, actions[idx])
+                mu, log_std, v = m.forward_all(obs[idx])
+                logp = m.log_prob(mu, log_std, actions[idx])
                 ratio = torch.exp(logp - old_logp[idx])
                 pg = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a).mean()
                 v_old = old_v[idx]
                 v_clipped = v_old + (v - v_old).clamp(-cfg.value_clip, cfg.value_clip)
                 vl = torch.max((v - ret_n[idx]) ** 2, (v_clipped - ret_n[idx]) ** 2).mean()
-                ent = m.entropy()
+                ent = m.entropy(log_std)
                 loss = pg + cfg.value_coef * vl - cfg.entropy_coef * ent
                 self.optimizer.zero_grad()
                 loss.backward()
@@ -202,12 +243,13 @@ class PPO:
                 with torch.no_grad():
                     # Exact KL(old || new) of the two diagonal Gaussians: far less noisy
                     # than a sample estimate, so the learning rate does not oscillate.
-                    var_new = torch.exp(2 * m.log_std)
+                    old_ls = old_log_std[idx]
+                    var_new = torch.exp(2 * log_std)
                     kl = (
                         (
-                            m.log_std
-                            - old_log_std
-                            + (torch.exp(2 * old_log_std) + (old_mu[idx] - mu) ** 2) / (2 * var_new)
+                            log_std
+                            - old_ls
+                            + (torch.exp(2 * old_ls) + (old_mu[idx] - mu) ** 2) / (2 * var_new)
                             - 0.5
                         )
                         .sum(-1)
@@ -235,7 +277,10 @@ class PPO:
         buf.t = 0
         out = {k: v / steps for k, v in stats.items()}
         out["lr"] = self.lr
-        out["action_std"] = float(m.log_std.detach().exp().mean())
+        if m.state_std:  # over the rollout's states
+            out["action_std"] = float(buf.log_std.exp().mean())
+        else:
+            out["action_std"] = float(m.log_std.detach().exp().mean())
         out["value_mean"] = float(buf.values.mean())
         out["return_mean"] = float(ret.mean())
         return out

@@ -242,6 +242,8 @@ class TeacherRun:
         if cfg.ppo.entropy_coef is None:  # the task's (recorded resolved in config.json)
             ppo = dataclasses.replace(cfg.ppo, entropy_coef=task_cls.ppo_entropy_coef)
             cfg = dataclasses.replace(cfg, ppo=ppo)
+        if cfg.ppo.std is None:  # the task's, as the entropy bonus
+            cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, std=task_cls.ppo_std))
         if cfg.method not in METHODS:
             raise ValueError(f"unknown method {cfg.method!r}; choose from {', '.join(METHODS)}")
         check_writable(cfg.out)  # before any simulation is built
@@ -297,6 +299,7 @@ class TeacherRun:
             obs_dim=self.ppo.model.obs_dim,
             action_dim=self.ppo.model.action_dim,
             hidden=list(self.cfg.ppo.hidden),
+            std=self.ppo.cfg.std,
             step=self.step,
             iteration=self.iteration,
             lr=self.ppo.lr,
@@ -370,13 +373,13 @@ class TeacherRun:
         ppo, w, gamma = self.ppo, self.cfg.bonus_weight, self.cfg.ppo.gamma
         explores = []
         for _ in range(self.cfg.ppo.rollout_steps):
-            action, logp, value, mu = ppo.act(obs)
+            action, logp, value, mu, log_std = ppo.act(obs)
             res = self.sim.step(action.clamp(-1.0, 1.0))
             done = res.terminated | res.truncated
             reward = res.reward
             if self.cfg.ppo.bootstrap_truncated:
                 reward = reward + gamma * value * (res.truncated & ~res.terminated)
-            ppo.buffer.add(obs, action, logp, value, reward, done, mu)
+            ppo.buffer.add(obs, action, logp, value, reward, done, mu, log_std)
             explores.append({k: res.explore[k] for k in EXPLORE_KEYS})
             tally["ep_return"] += res.reward
             if done.any():
@@ -580,9 +583,9 @@ def load_teacher(path: Path, task: str | None = None):
             f"features, but task {meta['task']!r} now has {t.privileged_dim} and "
             f"{t.action_dim}: the observation layout changed since it was trained; retrain it"
         )
-    model = ActorCritic(
-        meta["obs_dim"], meta["action_dim"], PPOConfig(hidden=tuple(meta["hidden"]))
-    )
+    # Checkpoints from before the state-dependent std have one shared std.
+    ppo_cfg = PPOConfig(hidden=tuple(meta["hidden"]), std=meta.get("std", "shared"))
+    model = ActorCritic(meta["obs_dim"], meta["action_dim"], ppo_cfg)
     load_state(model, tensors, "policy")
     return model.eval(), meta
 

@@ -18,11 +18,12 @@ def test_gae_matches_a_hand_computed_case():
     assert torch.allclose(ret, adv + values)
 
 
-def test_ppo_improves_the_return_on_a_tiny_budget():
+@pytest.mark.parametrize("std", ["shared", "state"])
+def test_ppo_improves_the_return_on_a_tiny_budget(std):
     torch.manual_seed(0)
     n, d, a = 64, 4, 2
     w = torch.randn(d, a) * 0.5
-    ppo = PPO(d, a, n, PPOConfig(hidden=(64, 64)))
+    ppo = PPO(d, a, n, PPOConfig(hidden=(64, 64), std=std))
 
     def reward(o, act):
         return -((act.clamp(-1, 1) - torch.tanh(o @ w)) ** 2).sum(-1)
@@ -32,13 +33,39 @@ def test_ppo_improves_the_return_on_a_tiny_budget():
     obs = torch.randn(n, d)
     for _ in range(30):
         for _ in range(ppo.cfg.rollout_steps):
-            act, logp, value, mu = ppo.act(obs)
-            ppo.buffer.add(obs, act, logp, value, reward(obs, act), torch.rand(n) < 0.1, mu)
+            act, logp, value, mu, log_std = ppo.act(obs)
+            r = reward(obs, act)
+            ppo.buffer.add(obs, act, logp, value, r, torch.rand(n) < 0.1, mu, log_std)
             obs = torch.randn(n, d)
         stats = ppo.update(obs)
     after = reward(probe, ppo.model.act(probe, deterministic=True)).mean()
     assert after > before + 0.5 * abs(before)  # the error shrinks by more than half
     assert stats["action_std"] < 1.0 and all(map(torch.isfinite, map(torch.tensor, stats.values())))
+
+
+def test_a_state_dependent_std_keeps_exploring_where_the_action_does_not_matter_yet():
+    # Two states: in the first the reward asks for a precise action, in the second it ignores
+    # the action. One shared std shrinks for both; a std per state shrinks only where it pays.
+    def train(std: str) -> torch.Tensor:
+        torch.manual_seed(1)
+        n = 128
+        ppo = PPO(2, 1, n, PPOConfig(hidden=(32, 32), std=std, rollout_steps=8))
+        first = torch.arange(n) % 2 == 0
+        obs = torch.stack([first.float(), (~first).float()], 1)
+        for _ in range(60):
+            for _ in range(ppo.cfg.rollout_steps):
+                act, logp, value, mu, log_std = ppo.act(obs)
+                r = torch.where(first, -((act[:, 0].clamp(-1, 1) - 0.5) ** 2), torch.zeros(n))
+                done = torch.ones(n, dtype=torch.bool)
+                ppo.buffer.add(obs, act, logp, value, r, done, mu, log_std)
+            ppo.update(obs)
+        with torch.no_grad():
+            _, log_std, _ = ppo.model.forward_all(torch.eye(2))
+        return log_std[:, 0].exp()
+
+    shared, state = train("shared"), train("state")
+    assert shared[0] == shared[1] and shared[0] < 0.7
+    assert state[0] < 0.7 and state[1] > 0.85 and state[1] > 1.5 * state[0]
 
 
 def test_policy_rejects_a_wrong_observation_size():

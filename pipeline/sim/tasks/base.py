@@ -183,6 +183,8 @@ class Task(ABC):
     Config: ClassVar[type[TaskConfig]] = TaskConfig
     # The teacher's PPO entropy bonus on this task, when `--ppo.entropy-coef` is not given.
     ppo_entropy_coef: ClassVar[float] = 0.0
+    # ... and its policy std, when `--ppo.std` is not given: "shared" or "state" (`PPOConfig`).
+    ppo_std: ClassVar[str] = "shared"
 
     # Filled by subclasses in `build`.
     target_shape: ObjectShape
