@@ -82,6 +82,122 @@ class ObjectShape:
         return "sphere", [s[0]]
 
 
+def _quat_to_mat(q: tuple[float, float, float, float]) -> np.ndarray:
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+@dataclass(frozen=True)
+class ShapePart:
+    """One primitive of a composite object, placed in the object's frame (quaternion wxyz)."""
+
+    shape: ObjectShape
+    pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        pos = tuple(float(v) for v in self.pos)
+        quat = tuple(float(v) for v in self.quat)
+        if len(pos) != 3 or len(quat) != 4 or not np.isfinite([*pos, *quat]).all():
+            raise ValueError(f"a part needs a finite pos (3) and quat (4), got {pos}, {quat}")
+        if not np.linalg.norm(quat) > 0:
+            raise ValueError("a part's quaternion must not be zero")
+        object.__setattr__(self, "pos", pos)
+        object.__setattr__(self, "quat", quat)
+
+    def to_local(self, points: np.ndarray) -> np.ndarray:
+        """(P, 3) object-frame points in this part's own frame."""
+        return (np.asarray(points, dtype=np.float64) - self.pos) @ _quat_to_mat(self.quat)
+
+    def contains(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """(P,) bool: object-frame points strictly inside this primitive, by `margin` (m)."""
+        q = self.to_local(points)
+        s, kind = self.shape.size, self.shape.kind
+        if kind in ("box", "book"):
+            return (np.abs(q) < np.asarray(s) / 2 - margin).all(axis=1)
+        if kind == "sphere":
+            return np.linalg.norm(q, axis=1) < s[0] - margin
+        radial = np.linalg.norm(q[:, :2], axis=1)
+        if kind == "cylinder":
+            return (radial < s[0] - margin) & (np.abs(q[:, 2]) < s[1] / 2 - margin)
+        # capsule: within radius of the axis segment
+        z = np.clip(q[:, 2], -s[1] / 2, s[1] / 2)
+        d = np.linalg.norm(q - np.stack([np.zeros_like(z), np.zeros_like(z), z], 1), axis=1)
+        return d < s[0] - margin
+
+
+@dataclass(frozen=True)
+class CompositeShape:
+    """An object made of primitives (a mug: a cylinder and a handle of boxes), one rigid body.
+
+    Its surface is the union's: the parts' surfaces without what lies inside another part.
+    `size` is the extent of its bounding box (x, y, z).
+    """
+
+    name: str
+    parts: tuple[ShapePart, ...]
+
+    def __post_init__(self) -> None:
+        if not self.parts:
+            raise ValueError(f"composite {self.name!r} has no parts")
+        object.__setattr__(self, "parts", tuple(self.parts))
+
+    @property
+    def kind(self) -> str:
+        return "composite"
+
+    def mesh(self) -> trimesh.Trimesh:
+        """The parts' meshes, placed, in one (not boolean-merged) mesh: for pictures and
+        bounds; `surface_samples` is the union's surface."""
+        meshes = []
+        for part in self.parts:
+            m = part.shape.mesh()
+            tf = np.eye(4)
+            tf[:3, :3], tf[:3, 3] = _quat_to_mat(part.quat), part.pos
+            m.apply_transform(tf)
+            meshes.append(m)
+        return trimesh.util.concatenate(meshes)
+
+    @property
+    def size(self) -> tuple[float, float, float]:
+        lo, hi = self.mesh().bounds
+        return tuple(float(v) for v in hi - lo)
+
+    def surface_samples(self, num_points: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 3) points and outward normals, area-uniform over the union's surface: each
+        part's surface is sampled by its area and the points inside another part dropped."""
+        rng = np.random.default_rng(seed)
+        meshes = [p.shape.mesh() for p in self.parts]
+        areas = np.array([m.area for m in meshes])
+        pts_all, nrm_all = [], []
+        want = int(num_points)
+        factor = 2.0
+        while True:
+            pts_all, nrm_all = [], []
+            for j, (part, mesh) in enumerate(zip(self.parts, meshes, strict=True)):
+                n = int(np.ceil(factor * want * areas[j] / areas.sum())) + 1
+                p, nr = sample_surface(mesh, n, seed=int(rng.integers(2**31)))
+                rot = _quat_to_mat(part.quat)
+                p, nr = p @ rot.T + part.pos, nr @ rot.T
+                keep = np.ones(len(p), dtype=bool)
+                for k, other in enumerate(self.parts):
+                    if k != j:
+                        keep &= ~other.contains(p, margin=1e-6)
+                pts_all.append(p[keep])
+                nrm_all.append(nr[keep])
+            pts, nrm = np.concatenate(pts_all), np.concatenate(nrm_all)
+            if len(pts) >= want:
+                pick = np.sort(rng.choice(len(pts), want, replace=False))
+                return pts[pick], nrm[pick]
+            factor *= 2.0
+
+
 @dataclass(frozen=True, eq=False)
 class SurfaceModel:
     """Object surface as the paper's ContactExplorer needs it (canonical object frame)."""
@@ -270,10 +386,17 @@ def _readonly(array: np.ndarray, dtype: type) -> np.ndarray:
 
 @functools.lru_cache(maxsize=64)
 def _build_surface_cached(
-    shape: ObjectShape, num_points: int, num_regions: int, normal_weight: float, seed: int
+    shape: ObjectShape | CompositeShape,
+    num_points: int,
+    num_regions: int,
+    normal_weight: float,
+    seed: int,
 ) -> SurfaceModel:
     """Uncached body of build_surface, keyed on normalised positional arguments."""
-    points, normals = sample_surface(shape.mesh(), num_points, seed=seed)
+    if isinstance(shape, CompositeShape):
+        points, normals = shape.surface_samples(num_points, seed=seed)
+    else:
+        points, normals = sample_surface(shape.mesh(), num_points, seed=seed)
     labels, centers, center_normals = surface_regions(
         points, normals, num_regions=num_regions, normal_weight=normal_weight, seed=seed
     )
@@ -287,7 +410,7 @@ def _build_surface_cached(
 
 
 def build_surface(
-    shape: ObjectShape,
+    shape: ObjectShape | CompositeShape,
     num_points: int = 1024,
     num_regions: int = 32,
     normal_weight: float = 0.5,

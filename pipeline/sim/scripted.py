@@ -278,3 +278,65 @@ class HookAndLift:
 
 TILED_PINCH = 0.045
 TILED_OVERSHOOT = 0.3
+
+
+class HandlePinch:
+    """A scripted grasping solution for the mug: pinch its handle's bar between the index and
+    middle fingers and lift.
+
+    The hand hangs down (the grasping start); per copy: 0. the fingertips' midpoint over the
+    bar;  1. down beside it, the bar between the two fingers;  2. the two fingers' MCP
+    side joints squeeze towards each other for a few steps;  3. straight up, squeezing.
+    """
+
+    SQUEEZE = 0.4  # rad of each MCP side joint towards the other finger
+
+    def __init__(self, sim: BatchedSim, gain: float = 0.7):
+        from pipeline.sim.tasks.grasping import HANDLE_BAR, Grasping
+
+        task = sim.task
+        if not isinstance(task, Grasping) or task.cfg.object != "mug":
+            raise TypeError(f"the handle pinch is written for grasping the mug, not {task.name}")
+        self.sim, self.task, self.gain = sim, task, gain
+        names = task.hand_names.keypoint_sites
+        self.kps = [names.index("rh_index_distal_kp"), names.index("rh_middle_distal_kp")]
+        self.bar = np.array(HANDLE_BAR)
+        n = sim.num_envs
+        self.phase = np.zeros(n, dtype=int)
+        self.count = np.zeros(n, dtype=int)
+
+    def __call__(self) -> torch.Tensor:
+        sim, task = self.sim, self.task
+        cfg = task.cfg.action
+        restarted = sim.steps.numpy() == 0
+        self.phase[restarted], self.count[restarted] = 0, 0
+        self.count += 1
+        ex = sim.explore
+        pose = ex["object_pose"].double().numpy()
+        kp = ex["keypoints"].double().numpy()
+        mid = kp[:, self.kps].mean(1)
+        hand_now = sim.controller.ctrl[:, task.robot.hand_act]
+        acts = np.zeros((sim.num_envs, task.action_dim))
+        for i in range(sim.num_envs):
+            w, z = pose[i, 3], pose[i, 6]
+            yaw = 2 * np.arctan2(z, w)  # the mug only turns about z on the table
+            c, s = np.cos(yaw), np.sin(yaw)
+            b = self.bar
+            bar = pose[i, :3] + np.array([c * b[0] - s * b[1], s * b[0] + c * b[1], b[2]])
+            hand = np.zeros(16)
+            ph, k = self.phase[i], self.count[i]
+            if ph == 0:
+                target = bar + np.array([0.0, 0.0, 0.08])
+                nxt = 1 if np.linalg.norm(mid[i] - target) < 0.01 else 0
+            elif ph == 1:
+                target = bar - np.array([0.0, 0.0, 0.005])
+                nxt = 2 if mid[i, 2] < bar[2] + 0.005 or k > 15 else 1
+            else:
+                hand[0], hand[4] = self.SQUEEZE, -self.SQUEEZE  # index and middle MCP side
+                target = mid[i] + np.array([0.0, 0.0, 0.05 if ph == 3 else 0.0])
+                nxt = 3 if ph == 3 or k > 6 else 2
+            if nxt != ph:
+                self.phase[i], self.count[i] = nxt, 0
+            acts[i, :3] = np.clip(self.gain * (target - mid[i]) / cfg.pos_scale, -1, 1)
+            acts[i, 6:] = np.clip((hand - hand_now[i]) / cfg.hand_scale, -1, 1)
+        return torch.as_tensor(acts, dtype=torch.float32)

@@ -160,7 +160,7 @@ def test_action_shape_is_checked():
 
 
 def test_unknown_task_names_the_registered_ones():
-    with pytest.raises(ValueError, match="registered tasks: box_push, retrieval, singulation"):
+    with pytest.raises(ValueError, match="registered tasks: box_push, grasping, retrieval, singulation"):
         get_task_class("pick_place")
 
 

@@ -15,8 +15,8 @@ import torch
 
 from pipeline.sim.batch import BatchedSim
 from pipeline.sim.scripted import HookAndLift
-from pipeline.sim.tasks import make_task
-from pipeline.sim.tasks.tiled_retrieval import TiledRetrieval, TiledRetrievalConfig
+from pipeline.sim.tasks import get_task_class, make_task
+from pipeline.sim.tasks.tiled_retrieval import TiledRetrievalConfig
 
 
 def test_eight_cubes_tile_the_bin_with_gaps_narrower_than_a_fingertip():
@@ -133,9 +133,11 @@ def test_a_near_row_cube_is_solvable_by_a_scripted_hook_and_lift(slot, seed):
     sim.close()
 
 
-def test_every_stage_runs_on_tiled_retrieval(tmp_path, capsys):
+@pytest.mark.parametrize("name", ["tiled_retrieval", "grasping"])
+def test_every_stage_runs_on_the_new_tasks(name, tmp_path, capsys):
     """teacher -> collect -> distill -> deploy --dry-run, tiny budgets, the student's sizes taken
-    from the task (seven moving cubes in the teacher's observation)."""
+    from the task (tiled: seven moving cubes in the teacher's observation; grasping: a target
+    of several geoms for the point-cloud mask)."""
     from pipeline.cli import main
     from pipeline.distill.collect import CollectConfig, run_collect
     from pipeline.distill.student import load_student
@@ -143,21 +145,20 @@ def test_every_stage_runs_on_tiled_retrieval(tmp_path, capsys):
     teachers, data, students = tmp_path / "teachers", tmp_path / "data", tmp_path / "students"
     main(
         [
-            "teacher", "--task", "tiled_retrieval", "--num-envs", "2", "--total-steps", "32",
+            "teacher", "--task", name, "--num-envs", "2", "--total-steps", "32",
             "--eval-envs", "1", "--threads", "1", "--out", str(teachers), "--no-progress",
             "--ppo.hidden", "32", "32", "--ppo.epochs", "1", "--ppo.minibatches", "1",
         ]
     )  # fmt: skip
-    ckpt = teachers / "tiled_retrieval" / "contact_explorer" / "seed0" / "last.safetensors"
+    ckpt = teachers / name / "contact_explorer" / "seed0" / "last.safetensors"
     assert ckpt.is_file()
     # Every episode succeeds after a few steps (no contact needed): a tiny dataset.
-    easy = TiledRetrieval(
-        TiledRetrievalConfig(
-            success_threshold=10.0, success_needs_contact=False, success_hold_steps=3
-        )
+    cls = get_task_class(name)
+    easy = cls(
+        cls.Config(success_threshold=10.0, success_needs_contact=False, success_hold_steps=3)
     )
     cfg = CollectConfig(
-        teacher=ckpt, task="tiled_retrieval", num_envs=2, threads=1, out=data, progress=False,
+        teacher=ckpt, task=name, num_envs=2, threads=1, out=data, progress=False,
         episodes=2, flush_every=2,
     )  # fmt: skip
     run_collect(cfg, task=easy)
@@ -171,14 +172,14 @@ def test_every_stage_runs_on_tiled_retrieval(tmp_path, capsys):
         ]
     )  # fmt: skip
     _, meta = load_student(students / "student.safetensors")
-    assert meta["task"] == "tiled_retrieval"
+    assert meta["task"] == name
     main(
         [
-            "deploy", "--dry-run", "--task", "tiled_retrieval", "--student",
+            "deploy", "--dry-run", "--task", name, "--student",
             str(students / "student.safetensors"), "--max-steps", "5", "--out",
             str(tmp_path / "deploy"),
         ]
     )  # fmt: skip
     timing = json.loads((tmp_path / "deploy" / "timing.json").read_text())
     assert timing["timing"]["ticks"] == 5
-    assert "tiled_retrieval" in capsys.readouterr().out
+    assert f"deploy {name}" in capsys.readouterr().out

@@ -12,12 +12,13 @@ import dataclasses
 
 from pipeline.sim.tasks.base import Task, TaskConfig
 from pipeline.sim.tasks.box_push import BoxPush
+from pipeline.sim.tasks.grasping import Grasping
 from pipeline.sim.tasks.retrieval import Retrieval
 from pipeline.sim.tasks.singulation import Singulation
 from pipeline.sim.tasks.tiled_retrieval import TiledRetrieval
 
 TASKS: dict[str, type[Task]] = {
-    t.name: t for t in (Singulation, Retrieval, BoxPush, TiledRetrieval)
+    t.name: t for t in (Singulation, Retrieval, BoxPush, TiledRetrieval, Grasping)
 }
 DEFAULT_TASK = "singulation"
 
