@@ -160,7 +160,8 @@ def test_action_shape_is_checked():
 
 
 def test_unknown_task_names_the_registered_ones():
-    with pytest.raises(ValueError, match="registered tasks: box_push, grasping, retrieval, singulation"):
+    names = "box_push, grasping, retrieval, singulation, tiled_retrieval"
+    with pytest.raises(ValueError, match=f"registered tasks: {names}"):
         get_task_class("pick_place")
 
 
