@@ -10,6 +10,7 @@ from pipeline.deploy.run import DeployConfig
 from pipeline.distill.collect import CollectConfig
 from pipeline.distill.export import ExportConfig
 from pipeline.distill.train import DistillConfig
+from pipeline.distill.view import ViewConfig
 from pipeline.sim.demo import SimDemoConfig
 from pipeline.teacher.report import ReportConfig
 from pipeline.teacher.sweep import SweepConfig
@@ -68,6 +69,13 @@ def distill(cfg: Annotated[DistillConfig, tyro.conf.arg(name="")]) -> None:
     run_distill(cfg)
 
 
+def view(cfg: Annotated[ViewConfig, tyro.conf.arg(name="")]) -> None:
+    """Pictures of a collected episode's fused point clouds (PNG strip, GIF), target in red."""
+    from pipeline.distill.view import run_view
+
+    run_view(cfg)
+
+
 def export(cfg: Annotated[ExportConfig, tyro.conf.arg(name="")]) -> None:
     """Write the student as ONNX (normalisation inside) beside its checkpoint; check both agree."""
     from pipeline.distill.export import run_export
@@ -94,6 +102,7 @@ def main(argv: list[str] | None = None) -> None:
             "collect": collect,
             "distill": distill,
             "export": export,
+            "view": view,
             "deploy": deploy,
         },
         description="Sim-to-real pipeline for a LEAP hand on an xArm (ContactExplorer).",

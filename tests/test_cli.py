@@ -48,7 +48,18 @@ def test_console_script_help_lists_working_stages():
     out = subprocess.run(
         [sys.executable, "-m", "pipeline.cli", "--help"], capture_output=True, text=True, check=True
     ).stdout
-    for stage in ("tasks", "sim-demo", "teacher", "collect", "distill", "deploy"):
+    for stage in (
+        "tasks",
+        "sim-demo",
+        "teacher",
+        "sweep",
+        "report",
+        "collect",
+        "distill",
+        "export",
+        "view",
+        "deploy",
+    ):
         assert stage in out, stage
 
 
