@@ -44,7 +44,9 @@ class DeployConfig:
 
     dry_run: bool = False  # the simulated rig; required unless --hardware names the devices
     hardware: Path | None = None  # YAML of the real devices (see pipeline/deploy/hardware.py)
-    task: str = DEFAULT_TASK
+    # None: the task --student was trained on, or the one --replay's dataset was collected on,
+    # else singulation
+    task: str | None = None
     student: Path | None = None  # checkpoint; default: the newest student of --task
     # torch: the safetensors checkpoint; onnx: the `pipeline export` graph beside it (a
     # --student ending in .onnx implies it), run by ONNX Runtime.
@@ -96,6 +98,28 @@ class DeployConfig:
         return path
 
 
+def _implied_task(cfg: DeployConfig) -> str:
+    """The task a --student or --replay names (read from its metadata), else the default."""
+    import json
+
+    from pipeline.distill.dataset import STATE_FILE
+    from pipeline.teacher.checkpoint import load_checkpoint
+
+    if cfg.replay is not None:
+        state = Path(cfg.replay) / STATE_FILE
+        try:
+            return str(json.loads(state.read_text()).get("task", DEFAULT_TASK))
+        except (OSError, ValueError):
+            return DEFAULT_TASK  # not ours, or unreadable: load_episode says what is wrong
+    if cfg.student is not None:
+        path = Path(cfg.student)
+        if cfg.runtime == "onnx" or path.suffix == ".onnx":
+            path = path.with_suffix(".safetensors")
+        if path.is_file():
+            return str(load_checkpoint(path)[1].get("task", DEFAULT_TASK))
+    return DEFAULT_TASK
+
+
 def _student_source(cfg: DeployConfig, task: Task) -> tuple[PolicySource, Path, int]:
     path = (
         Path(cfg.student)
@@ -145,8 +169,9 @@ def _deploy(
 ) -> dict[str, Any]:
     # Phase: task and action source.
     if task is None:
-        get_task_class(cfg.task)
-        task = make_task(cfg.task)
+        name = cfg.task or _implied_task(cfg)
+        get_task_class(name)
+        task = make_task(name)
     if not isinstance(task, HandArmTask):
         raise ValueError(
             f"deploy drives the xArm + LEAP hand; task {task.name!r} has no such robot"

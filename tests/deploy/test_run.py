@@ -99,7 +99,16 @@ def test_a_student_of_another_task_is_refused(tmp_path):
     path = tmp_path / "student.safetensors"
     save_student(path, Student(), {"task": "retrieval"})
     with pytest.raises(CheckpointError, match="retrieval"):
-        run_deploy(DeployConfig(dry_run=True, student=path, max_steps=2, out=tmp_path / "r"))
+        run_deploy(
+            DeployConfig(
+                dry_run=True, task="singulation", student=path, max_steps=2, out=tmp_path / "r"
+            )
+        )
+    # Without --task the student's own task is the one deployed.
+    summary = run_deploy(
+        DeployConfig(dry_run=True, student=path, max_steps=2, out=tmp_path / "own")
+    )
+    assert summary["task"] == "retrieval"
     with pytest.raises(CheckpointError, match="no student"):
         run_deploy(DeployConfig(dry_run=True, students_root=tmp_path / "none", out=tmp_path / "s"))
 

@@ -175,7 +175,7 @@ def test_every_stage_runs_on_the_new_tasks(name, tmp_path, capsys):
     assert meta["task"] == name
     main(
         [
-            "deploy", "--dry-run", "--task", name, "--student",
+            "deploy", "--dry-run", "--student",
             str(students / "student.safetensors"), "--max-steps", "5", "--out",
             str(tmp_path / "deploy"),
         ]
