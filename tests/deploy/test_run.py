@@ -208,7 +208,9 @@ def test_a_randomised_episode_replays_with_its_recorded_physics(tmp_path):
             1024, 23, ep["observation.privileged"].shape[1], 22, ep["sim.qpos"].shape[1],
             ep["sim.qvel"].shape[1], ep["sim.model"].shape[1] if recorded else 0,
         )  # fmt: skip
-        writer = EpisodeWriter(root, f"local/{root.name}", spec, 10, "singulation", {"task": "singulation"})
+        writer = EpisodeWriter(
+            root, f"local/{root.name}", spec, 10, "singulation", {"task": "singulation"}
+        )
         writer.add_episode(ep)
         writer.flush()
         episode = load_episode(root, 0)
