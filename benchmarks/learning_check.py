@@ -10,6 +10,13 @@ the new one still learns (best success, success per start, steps to 70%).
     .venv/bin/python benchmarks/learning_check.py --record    # after an intended change
 
 The default is ContactExplorer, seed 7, N=256, 1M steps, 1 thread (about 15 minutes alone).
+
+"To the last digit" holds on one kind of machine: another CPU (or MuJoCo / torch build) rounds a
+few floats differently, and over hundreds of PPO updates the curve drifts apart (as the reference
+trajectories' energy score does by 8.8e-4 between an Intel and an AMD host). So the expected
+curves are kept per machine signature (CPU model, MuJoCo and torch versions); on a machine with
+none recorded, record one from the unchanged code first (`git stash; ... --record; git stash
+pop`), then check the change against it.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ from __future__ import annotations
 import pipeline  # noqa: F401  (first: sets the OpenMP spin before torch loads it)
 import argparse
 import json
+import platform
 import subprocess
 import sys
 import tempfile
@@ -25,6 +33,31 @@ from pathlib import Path
 
 EXPECTED = Path(__file__).with_name("learning_check_expected.json")
 KEYS = ("eval_success", "eval_return")
+
+
+def machine() -> str:
+    """What the curve's last digits depend on: CPU model, MuJoCo and torch versions."""
+    import mujoco
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        lines = []
+    names = [ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name")]
+    cpu = names[0] if names else cpu
+    return f"{cpu}; mujoco {mujoco.__version__}; torch {torch.__version__}"
+
+
+def load_records() -> list[dict]:
+    """The recorded curves; the first file format held one curve of an unnoted machine."""
+    if not EXPECTED.is_file():
+        return []
+    data = json.loads(EXPECTED.read_text())
+    if "records" in data:
+        return data["records"]
+    return [{"machine": "unknown (recorded before machines were noted)", **data}]
 
 
 def run(args: argparse.Namespace, out: Path) -> tuple[list[dict], dict[str, float]]:
@@ -70,15 +103,28 @@ def main() -> None:
     settings = {
         k: getattr(args, k) for k in ("method", "seed", "num_envs", "total_steps", "threads")
     }
+    here = machine()
+    records = load_records()
     if args.record:
-        record = {"settings": settings, "curve": curve, "best_by_start": by_start}
-        EXPECTED.write_text(json.dumps(record, indent=1) + "\n")
-        print(f"recorded {EXPECTED}")
+        records = [r for r in records if (r["machine"], r["settings"]) != (here, settings)]
+        records.append(
+            {"machine": here, "settings": settings, "curve": curve, "best_by_start": by_start}
+        )
+        tmp = EXPECTED.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"records": records}, indent=1) + "\n")
+        tmp.replace(EXPECTED)
+        print(f"recorded {EXPECTED} for {here}")
         return
-    expected = json.loads(EXPECTED.read_text())
-    if expected["settings"] != settings:
-        print(f"no recorded curve for these settings (recorded: {expected['settings']})")
-        return
+    same_settings = [r for r in records if r["settings"] == settings]
+    mine = [r for r in same_settings if r["machine"] == here]
+    if not mine:
+        print(f"no curve recorded on this machine ({here}) with these settings; recorded on:")
+        for r in same_settings or records:
+            best_r = max(c[key] for c in r["curve"])
+            print(f"  {r['machine']}: best {best_r:.3f}")
+        print("record one from the unchanged code first (--record), then check the change")
+        sys.exit(2)
+    expected = mine[0]
     ref = {c["step"]: c[key] for c in expected["curve"]}
     diffs = [(c["step"], c[key], ref.get(c["step"])) for c in curve]
     same = all(r is not None and abs(v - r) < 1e-9 for _, v, r in diffs)
