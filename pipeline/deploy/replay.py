@@ -58,24 +58,14 @@ class RecordedEpisode:
 
 def load_episode(root: Path, index: int = 0) -> RecordedEpisode:
     """Episode `index` of the LeRobot dataset at `root` (written by `pipeline collect`)."""
-    from pipeline.distill.dataset import DatasetError, load_dataset
+    from pipeline.distill.dataset import episode_frames
 
-    ds = load_dataset(Path(root))
-    hf = ds.hf_dataset.with_format("numpy")
-    missing = [k for k in ("action", "sim.qpos", "sim.qvel") if k not in hf.column_names]
-    if missing:
-        raise DatasetError(
-            f"{root} has no {', '.join(missing)}: only datasets written with the simulator "
-            "state (pipeline collect) can be replayed"
-        )
-    episodes = np.asarray(hf["episode_index"])
-    rows = np.flatnonzero(episodes == index)
-    if len(rows) == 0:
-        raise DatasetError(
-            f"{root} has no episode {index} (it has {ds.num_episodes}: 0 .. {ds.num_episodes - 1})"
-        )
-    sub = hf.select(rows.tolist())
-    order = np.argsort(np.asarray(sub["frame_index"]))
+    sub, order = episode_frames(
+        root,
+        index,
+        ("action", "sim.qpos", "sim.qvel"),
+        "only datasets written with the simulator state (pipeline collect) can be replayed",
+    )
     priv = (
         np.asarray(sub["observation.privileged"])[order]
         if "observation.privileged" in sub.column_names

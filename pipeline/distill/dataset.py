@@ -323,3 +323,21 @@ def load_dataset(root: Path, history: int = 1, fps: int | None = None):
     except Exception as e:  # LeRobot raises many kinds; name the folder and the cause
         cause = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise DatasetError(f"cannot load the dataset at {root}: {cause}") from e
+
+
+def episode_frames(root: Path, index: int, needs: tuple[str, ...], what: str):
+    """(rows of episode `index` as a numpy-format HF dataset, their frame order) of the LeRobot
+    dataset at `root`; DatasetError when a column of `needs` is missing (`what` says what it
+    was needed for) or the episode does not exist."""
+    ds = load_dataset(Path(root))
+    hf = ds.hf_dataset.with_format("numpy")
+    missing = [k for k in needs if k not in hf.column_names]
+    if missing:
+        raise DatasetError(f"{root} has no {', '.join(missing)}: {what}")
+    rows = np.flatnonzero(np.asarray(hf["episode_index"]) == index)
+    if len(rows) == 0:
+        raise DatasetError(
+            f"{root} has no episode {index} (it has {ds.num_episodes}: 0 .. {ds.num_episodes - 1})"
+        )
+    sub = hf.select(rows.tolist())
+    return sub, np.argsort(np.asarray(sub["frame_index"]))

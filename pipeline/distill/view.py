@@ -13,8 +13,6 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.distill.dataset import DatasetError
-
 
 @dataclass(frozen=True)
 class ViewConfig:
@@ -29,20 +27,9 @@ class ViewConfig:
 
 def episode_clouds(root: Path, index: int) -> np.ndarray:
     """(T, P, 4) the episode's point clouds (x, y, z, mask) in frame order."""
-    from pipeline.distill.dataset import load_dataset
+    from pipeline.distill.dataset import episode_frames
 
-    ds = load_dataset(Path(root))
-    hf = ds.hf_dataset.with_format("numpy")
-    if "observation.point_cloud" not in hf.column_names:
-        raise DatasetError(f"{root} has no observation.point_cloud: nothing to view")
-    episodes = np.asarray(hf["episode_index"])
-    rows = np.flatnonzero(episodes == index)
-    if len(rows) == 0:
-        raise DatasetError(
-            f"{root} has no episode {index} (it has {ds.num_episodes}: 0 .. {ds.num_episodes - 1})"
-        )
-    sub = hf.select(rows.tolist())
-    order = np.argsort(np.asarray(sub["frame_index"]))
+    sub, order = episode_frames(root, index, ("observation.point_cloud",), "nothing to view")
     return np.asarray(sub["observation.point_cloud"], dtype=np.float32)[order]
 
 
