@@ -400,6 +400,11 @@ class TeacherRun:
                 f"{self.cfg.method}); the last checkpoint {self.ckpt} is intact"
             )
         tally["bonus"] += float(bonus.mean(1).sum())
+        # The hand's contact with the object, for every method (the bonus logs its own, when it
+        # has one): any keypoint pressing on it with the task's contact force.
+        force = torch.stack([e["keypoint_force"] for e in explores])  # (T, N, L)
+        touching = (force > self.sim.cfg.contact_force).any(-1).float()
+        tally["contact"] = tally.get("contact", 0.0) + float(touching.mean(1).sum())
         for k, v in terms.items():
             tally["terms"][k] = tally["terms"].get(k, 0.0) + float(v.float().mean(1).sum())
         return obs
@@ -473,12 +478,14 @@ class TeacherRun:
                     "train_success": train_sr,
                     "episode_return": sum(r for _, r in recent) / len(recent) if recent else None,
                     "bonus/total": tally["bonus"] / steps,
+                    "task/contact_rate": tally.get("contact", 0.0) / steps,
                     **{f"bonus/{k}": v / steps for k, v in tally["terms"].items()},
                     "steps_per_s": per_iter / (t2 - t0),
                     "rollout_s": t1 - t0,
                     "update_s": t2 - t1,
                 }
                 tally["bonus"], tally["terms"], tally["steps"] = 0.0, {}, 0
+                tally["contact"] = 0.0
                 maybe_evaluate(rec)
                 log.add({"step": self.step, "iteration": self.iteration, **rec})
                 if "eval_success" in rec:

@@ -42,6 +42,8 @@ def test_cli_teacher_runs_end_to_end(tmp_path, capsys):
     recs = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in recs if "ppo/kl" in r] == [64, 128]
     assert "bonus/contact_reward" in recs[1] and "bonus_update/coverage" in recs[1]
+    # Every method logs the hand's contact rate; the explorer's (distance and force) is a subset.
+    assert 0.0 <= recs[1]["bonus/contact_rate"] <= recs[1]["task/contact_rate"] <= 1.0
     out = capsys.readouterr().out
     assert "best success" in out and str(d / "learning_curve.png") in out
     assert str(d / "coverage.png") in out
