@@ -132,6 +132,26 @@ class PressAndDrag:
         return torch.as_tensor(acts, dtype=torch.float32)
 
 
+class _Phases:
+    """Per-copy phase of a scripted policy and the steps spent in it; a copy whose episode
+    starts again starts again at phase 0."""
+
+    def __init__(self, n: int):
+        self.phase = np.zeros(n, dtype=int)
+        self.count = np.zeros(n, dtype=int)
+
+    def tick(self, sim: BatchedSim) -> None:
+        """Once per control step, before the copies' phases are read."""
+        restarted = sim.steps.numpy() == 0
+        self.phase[restarted], self.count[restarted] = 0, 0
+        self.count += 1
+
+    def go(self, i: int, nxt: int) -> None:
+        """Copy i moves on to phase `nxt` (its step count restarts if that is a new phase)."""
+        if nxt != self.phase[i]:
+            self.phase[i], self.count[i] = nxt, 0
+
+
 class HookAndLift:
     """A scripted retrieval solution: hook the far face, lift the object up the exit wall, pinch it.
 
@@ -172,8 +192,7 @@ class HookAndLift:
         self.sim, self.task, self.gain, self.rot_gain = sim, task, gain, rot_gain
         self.tiled = isinstance(task, TiledRetrieval)
         n = sim.num_envs
-        self.phase = np.zeros(n, dtype=int)
-        self.count = np.zeros(n, dtype=int)
+        self.phases = _Phases(n)
         self.half = np.asarray(task.target_shape.size) / 2
         self.hook = np.array(HOOK_HAND)
         self.open = self.hook.copy()
@@ -190,7 +209,7 @@ class HookAndLift:
     def _targets(self, i: int, pad: np.ndarray, obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Copy i's pad target (3,) and hand joint targets (16,); advances its phase."""
         c = self.task.cfg
-        ph, k = self.phase[i], self.count[i]
+        ph, k = self.phases.phase[i], self.phases.count[i]
         hand = self.open.copy() if ph < 5 else self.hook.copy()
         far, top, y = obj[0] + self.half[0], obj[2] + self.half[2], obj[1]
         rest = c.floor_top + self.half[2]  # the object's centre height standing on the floor
@@ -249,16 +268,13 @@ class HookAndLift:
                     nxt = 3  # dropped it
             else:
                 target = pad + (goal - obj)
-        if nxt != ph:
-            self.phase[i], self.count[i] = nxt, 0
+        self.phases.go(i, nxt)
         return target, hand
 
     def __call__(self) -> torch.Tensor:
         sim, task = self.sim, self.task
         cfg = task.cfg.action
-        restarted = sim.steps.numpy() == 0
-        self.phase[restarted], self.count[restarted] = 0, 0
-        self.count += 1
+        self.phases.tick(sim)
         reads = sim._obs["reads"]
         obj = sim.explore["object_pose"].double().numpy()[:, :3]
         mat = np.swapaxes(reads["flange_axes"].double().numpy(), 1, 2)
@@ -266,7 +282,7 @@ class HookAndLift:
         hand_now = sim.controller.ctrl[:, task.robot.hand_act]
         acts = np.zeros((sim.num_envs, task.action_dim))
         for i in range(sim.num_envs):
-            gain = 1.0 if self.phase[i] == 0 else self.gain  # free space: full speed
+            gain = 1.0 if self.phases.phase[i] == 0 else self.gain  # free space: full speed
             target, hand = self._targets(i, pad[i], obj[i])
             acts[i, :3] = np.clip(gain * (target - pad[i]) / cfg.pos_scale, -1, 1)
             err = mat_to_rotvec(self.rot @ mat[i].T)
@@ -302,15 +318,12 @@ class HandlePinch:
         self.kps = [names.index("rh_index_distal_kp"), names.index("rh_middle_distal_kp")]
         self.bar = np.array(HANDLE_BAR)
         n = sim.num_envs
-        self.phase = np.zeros(n, dtype=int)
-        self.count = np.zeros(n, dtype=int)
+        self.phases = _Phases(n)
 
     def __call__(self) -> torch.Tensor:
         sim, task = self.sim, self.task
         cfg = task.cfg.action
-        restarted = sim.steps.numpy() == 0
-        self.phase[restarted], self.count[restarted] = 0, 0
-        self.count += 1
+        self.phases.tick(sim)
         ex = sim.explore
         pose = ex["object_pose"].double().numpy()
         kp = ex["keypoints"].double().numpy()
@@ -324,7 +337,7 @@ class HandlePinch:
             b = self.bar
             bar = pose[i, :3] + np.array([c * b[0] - s * b[1], s * b[0] + c * b[1], b[2]])
             hand = np.zeros(16)
-            ph, k = self.phase[i], self.count[i]
+            ph, k = self.phases.phase[i], self.phases.count[i]
             if ph == 0:
                 target = bar + np.array([0.0, 0.0, 0.08])
                 nxt = 1 if np.linalg.norm(mid[i] - target) < 0.01 else 0
@@ -335,8 +348,7 @@ class HandlePinch:
                 hand[0], hand[4] = self.SQUEEZE, -self.SQUEEZE  # index and middle MCP side
                 target = mid[i] + np.array([0.0, 0.0, 0.05 if ph == 3 else 0.0])
                 nxt = 3 if ph == 3 or k > 6 else 2
-            if nxt != ph:
-                self.phase[i], self.count[i] = nxt, 0
+            self.phases.go(i, nxt)
             acts[i, :3] = np.clip(self.gain * (target - mid[i]) / cfg.pos_scale, -1, 1)
             acts[i, 6:] = np.clip((hand - hand_now[i]) / cfg.hand_scale, -1, 1)
         return torch.as_tensor(acts, dtype=torch.float32)

@@ -239,11 +239,11 @@ class TeacherRun:
         from pipeline.teacher.bonuses import METHODS, explore_context, make_bonus
 
         task_cls = get_task_class(cfg.task)  # clear error on a wrong task name before any work
-        if cfg.ppo.entropy_coef is None:  # the task's (recorded resolved in config.json)
-            ppo = dataclasses.replace(cfg.ppo, entropy_coef=task_cls.ppo_entropy_coef)
-            cfg = dataclasses.replace(cfg, ppo=ppo)
-        if cfg.ppo.std is None:  # the task's, as the entropy bonus
-            cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, std=task_cls.ppo_std))
+        # PPO settings left open are the task's (recorded resolved in config.json).
+        task_ppo = {"entropy_coef": task_cls.ppo_entropy_coef, "std": task_cls.ppo_std}
+        unset = {k: v for k, v in task_ppo.items() if getattr(cfg.ppo, k) is None}
+        if unset:
+            cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, **unset))
         if cfg.method not in METHODS:
             raise ValueError(f"unknown method {cfg.method!r}; choose from {', '.join(METHODS)}")
         check_writable(cfg.out)  # before any simulation is built
@@ -404,7 +404,7 @@ class TeacherRun:
         # has one): any keypoint pressing on it with the task's contact force.
         force = torch.stack([e["keypoint_force"] for e in explores])  # (T, N, L)
         touching = (force > self.sim.cfg.contact_force).any(-1).float()
-        tally["contact"] = tally.get("contact", 0.0) + float(touching.mean(1).sum())
+        tally["contact"] += float(touching.mean(1).sum())
         for k, v in terms.items():
             tally["terms"][k] = tally["terms"].get(k, 0.0) + float(v.float().mean(1).sum())
         return obs
@@ -429,7 +429,7 @@ class TeacherRun:
                 self.sim, torch.Generator().manual_seed(cfg.seed + 7919 * self.iteration)
             )
         tally = {"ep_return": torch.zeros(cfg.num_envs), "recent": deque(maxlen=RECENT)}
-        tally |= {"bonus": 0.0, "terms": {}, "steps": 0}
+        tally |= {"bonus": 0.0, "contact": 0.0, "terms": {}, "steps": 0}
         self._t_start = time.perf_counter()
         last_ckpt, sr = time.perf_counter(), float("nan")
         # Torch threads for everything (policy, PPO, the bonus and its hash training): with
@@ -478,14 +478,13 @@ class TeacherRun:
                     "train_success": train_sr,
                     "episode_return": sum(r for _, r in recent) / len(recent) if recent else None,
                     "bonus/total": tally["bonus"] / steps,
-                    "task/contact_rate": tally.get("contact", 0.0) / steps,
+                    "task/contact_rate": tally["contact"] / steps,
                     **{f"bonus/{k}": v / steps for k, v in tally["terms"].items()},
                     "steps_per_s": per_iter / (t2 - t0),
                     "rollout_s": t1 - t0,
                     "update_s": t2 - t1,
                 }
-                tally["bonus"], tally["terms"], tally["steps"] = 0.0, {}, 0
-                tally["contact"] = 0.0
+                tally |= {"bonus": 0.0, "contact": 0.0, "terms": {}, "steps": 0}
                 maybe_evaluate(rec)
                 log.add({"step": self.step, "iteration": self.iteration, **rec})
                 if "eval_success" in rec:

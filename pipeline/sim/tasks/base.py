@@ -305,10 +305,8 @@ class Task(ABC):
             g: np.array(sorted({model.geom(n).id for n in names}), dtype=np.int64)
             for g, names in self.contact_group_geoms(model).items()
         }
-        self.obstacle_geom_ids = np.array(
-            [model.geom(n).id for n in self.obstacle_geoms()], dtype=np.int64
-        )
         names = self.obstacle_geoms()
+        self.obstacle_geom_ids = np.array([model.geom(n).id for n in names], dtype=np.int64)
         moving = self.moving_obstacle_geoms()
         if not set(moving) <= set(names):
             raise ValueError(f"{self.name}: moving obstacles {moving} must be obstacle geoms")

@@ -52,6 +52,40 @@ class HandArmConfig(TaskConfig):
     arm_contact_limit: float | None = None
 
 
+def add_open_box(
+    spec: mujoco.MjSpec,
+    names: tuple[str, str, str, str, str],
+    center: tuple[float, float],
+    inner: tuple[float, float],
+    wall_height: float,
+    thickness: float,
+    bottom: float,
+    wall_kw: dict,
+    floor_kw: dict | None = None,
+) -> None:
+    """A top-open box of box geoms standing at z `bottom`: its floor, then the walls on the
+    -x, +x, +y and -y sides, named by `names` in that order (floor first). `inner` is the inside
+    (x, y); the walls stand on the floor's outer edge. Geom keywords: `wall_kw` for the walls
+    (and the floor unless `floor_kw` is given)."""
+    cx, cy = center
+    ix, iy = inner
+    t, h = thickness, wall_height
+    ox, oy = ix / 2 + t, iy / 2 + t  # outer half sizes
+    floor, near, far, left, right = names
+    spec.worldbody.add_geom(
+        name=floor, size=[ox, oy, t / 2], pos=[cx, cy, bottom + t / 2], **(floor_kw or wall_kw)
+    )
+    zc = bottom + t + h / 2
+    walls = {
+        near: ([t / 2, oy, h / 2], [cx - ix / 2 - t / 2, cy, zc]),
+        far: ([t / 2, oy, h / 2], [cx + ix / 2 + t / 2, cy, zc]),
+        left: ([ix / 2, t / 2, h / 2], [cx, cy + iy / 2 + t / 2, zc]),
+        right: ([ix / 2, t / 2, h / 2], [cx, cy - iy / 2 - t / 2, zc]),
+    }
+    for name, (size, pos) in walls.items():
+        spec.worldbody.add_geom(name=name, size=size, pos=pos, **wall_kw)
+
+
 class HandArmTask(Task):
     """Base class of tasks with the xArm + LEAP right hand."""
 

@@ -41,7 +41,7 @@ import torch
 from pipeline.sim.objects import ObjectShape
 from pipeline.sim.robot import ROBOT_BIT, SCENE_BIT
 from pipeline.sim.tasks.base import Range
-from pipeline.sim.tasks.hand_arm import HandArmConfig, HandArmTask
+from pipeline.sim.tasks.hand_arm import HandArmConfig, HandArmTask, add_open_box
 
 WALLS = ("wall_exit", "wall_far", "wall_left", "wall_right")
 STARTS = ("default", "pre_contact")
@@ -178,23 +178,7 @@ class Retrieval(HandArmTask):
             conaffinity=SCENE_BIT | ROBOT_BIT,
             rgba=[0.6, 0.45, 0.3, 1],
         )
-        ox, oy = ix / 2 + t, iy / 2 + t  # outer half sizes
-        spec.worldbody.add_geom(
-            name="bin_floor", size=[ox, oy, t / 2], pos=[cx, cy, cfg.table_top + t / 2], **kw
-        )
-        zc = cfg.floor_top + h / 2
-        spec.worldbody.add_geom(
-            name="wall_exit", size=[t / 2, oy, h / 2], pos=[cx - ix / 2 - t / 2, cy, zc], **kw
-        )
-        spec.worldbody.add_geom(
-            name="wall_far", size=[t / 2, oy, h / 2], pos=[cx + ix / 2 + t / 2, cy, zc], **kw
-        )
-        spec.worldbody.add_geom(
-            name="wall_left", size=[ix / 2, t / 2, h / 2], pos=[cx, cy + iy / 2 + t / 2, zc], **kw
-        )
-        spec.worldbody.add_geom(
-            name="wall_right", size=[ix / 2, t / 2, h / 2], pos=[cx, cy - iy / 2 - t / 2, zc], **kw
-        )
+        add_open_box(spec, ("bin_floor", *WALLS), (cx, cy), (ix, iy), h, t, cfg.table_top, kw)
         gtype, gsize = self.target_shape.mujoco_geom()
         half_z = cfg.object_size[2] / 2
         target = spec.worldbody.add_body(name="target", pos=[cx, cy, cfg.floor_top + half_z])

@@ -32,7 +32,7 @@ import torch
 
 from pipeline.sim.objects import ObjectShape
 from pipeline.sim.robot import ROBOT_BIT, SCENE_BIT
-from pipeline.sim.tasks.hand_arm import HandArmConfig, HandArmTask
+from pipeline.sim.tasks.hand_arm import HandArmConfig, HandArmTask, add_open_box
 from pipeline.sim.tasks.retrieval import DEFAULT_ARM_Q, DEFAULT_HAND_Q, Retrieval
 
 WALLS = ("bin_wall_near", "bin_wall_far", "bin_wall_left", "bin_wall_right")
@@ -133,21 +133,10 @@ class TiledRetrieval(HandArmTask):
             friction=[cfg.wall_friction, 0.005, 0.0001],
             priority=1,  # the bin's friction is the pair's (MuJoCo otherwise takes the max)
         )
-        spec.worldbody.add_geom(
-            name="bin_floor",
-            size=[ox, oy, t / 2],
-            pos=[cx, cy, cfg.table_top + t / 2],
-            **(kw | {"friction": [cfg.floor_friction, 0.005, 0.0001]}),
+        floor_kw = kw | {"friction": [cfg.floor_friction, 0.005, 0.0001]}
+        add_open_box(
+            spec, ("bin_floor", *WALLS), (cx, cy), (ix, iy), h, t, cfg.table_top, kw, floor_kw
         )
-        zc = cfg.floor_top + h / 2
-        walls = {
-            "bin_wall_near": ([t / 2, oy, h / 2], [cx - ix / 2 - t / 2, cy, zc]),
-            "bin_wall_far": ([t / 2, oy, h / 2], [cx + ix / 2 + t / 2, cy, zc]),
-            "bin_wall_left": ([ix / 2, t / 2, h / 2], [cx, cy + iy / 2 + t / 2, zc]),
-            "bin_wall_right": ([ix / 2, t / 2, h / 2], [cx, cy - iy / 2 - t / 2, zc]),
-        }
-        for name, (size, pos) in walls.items():
-            spec.worldbody.add_geom(name=name, size=size, pos=pos, **kw)
         cube_kw = dict(
             type=mujoco.mjtGeom.mjGEOM_BOX,
             size=[side / 2] * 3,
