@@ -545,15 +545,27 @@ class RobotIndex:
         return int(self.keypoint_finger.max()) + 1
 
 
-def base_spec(timestep: float = 0.005) -> mujoco.MjSpec:
-    """An empty scene with the solver options every task shares."""
+def base_spec(
+    timestep: float = 0.005,
+    cone: str = "elliptic",
+    impratio: float = 5.0,
+    iterations: int = 100,
+    ls_iterations: int = 50,
+    tolerance: float = 1e-8,
+) -> mujoco.MjSpec:
+    """An empty scene with the solver options every task shares (`TaskConfig.physics`)."""
     spec = mujoco.MjSpec()
     spec.compiler.degree = False  # every angle in this package is in radians
     spec.option.timestep = timestep
     # implicitfast integrates joint damping implicitly: stiff position servos stay stable at 5 ms.
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC  # no pyramid bias in sliding contacts
-    spec.option.impratio = 5.0  # stiffer friction: less creep of grasped objects
+    # Elliptic: no pyramid bias in sliding contacts.
+    spec.option.cone = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC,
+                        "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}[cone]  # fmt: skip
+    spec.option.impratio = impratio  # 5: stiffer friction, less creep of grasped objects
+    spec.option.iterations = iterations
+    spec.option.ls_iterations = ls_iterations
+    spec.option.tolerance = tolerance
     spec.visual.global_.offwidth = 640
     spec.visual.global_.offheight = 480
     spec.worldbody.add_light(pos=[0.5, -0.5, 1.5], dir=[-0.3, 0.3, -1], diffuse=[0.8, 0.8, 0.8])

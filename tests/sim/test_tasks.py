@@ -189,6 +189,22 @@ def test_timestep_must_divide_the_control_period():
         TaskConfig(control_hz=10.0, timestep=0.003)
 
 
+def test_solver_options_come_from_the_task_spec():
+    default = make_task("box_push").model.opt
+    assert default.cone == mujoco.mjtCone.mjCONE_ELLIPTIC and default.impratio == 5.0
+    assert (default.iterations, default.ls_iterations, default.tolerance) == (100, 50, 1e-8)
+    spec = "box_push:cone=pyramidal,impratio=1,solver_iterations=10,ls_iterations=7,"
+    spec += "solver_tolerance=1e-6,timestep=0.01"
+    opt = make_task(spec).model.opt
+    assert opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL and opt.impratio == 1.0
+    assert (opt.iterations, opt.ls_iterations, opt.tolerance) == (10, 7, 1e-6)
+    assert opt.timestep == 0.01 and make_task(spec).cfg.substeps == 10
+    with pytest.raises(ValueError, match="cone"):
+        TaskConfig(cone="round")
+    with pytest.raises(ValueError, match="solver_iterations"):
+        TaskConfig(solver_iterations=0)
+
+
 # ----- the appendix's reward template on hand-made inputs ---------------------------------
 
 

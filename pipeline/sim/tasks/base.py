@@ -71,6 +71,13 @@ class TaskConfig:
 
     control_hz: float = 10.0  # the paper trains and deploys at 10 Hz
     timestep: float = 0.005  # physics step (s); 20 substeps per control step at 10 Hz
+    # MuJoCo solver options (issue 16 measured the alternatives: `benchmarks/physics_settings.py`;
+    # a larger timestep breaks retrieval, see the README's physics section).
+    cone: str = "elliptic"  # friction cones: "elliptic" (no pyramid bias) or "pyramidal"
+    impratio: float = 5.0  # friction-to-normal impedance ratio: stiffer friction, less creep
+    solver_iterations: int = 100  # MuJoCo's default cap (Newton uses 2-4 on our scenes)
+    ls_iterations: int = 50  # line-search cap (MuJoCo's default)
+    solver_tolerance: float = 1e-8  # MuJoCo's default
     episode_steps: int = 100  # control steps before truncation (10 s at 10 Hz)
     # Reward template (appendix): weights, tolerance and initial running minima.
     w_reach: float = 20.0
@@ -111,6 +118,21 @@ class TaskConfig:
             )
         if self.episode_steps < 1:
             raise ValueError("episode_steps must be >= 1")
+        if self.cone not in ("elliptic", "pyramidal"):
+            raise ValueError(f"cone must be 'elliptic' or 'pyramidal', got {self.cone!r}")
+        if self.solver_iterations < 1 or self.ls_iterations < 1 or self.solver_tolerance < 0:
+            raise ValueError("solver_iterations, ls_iterations >= 1 and solver_tolerance >= 0")
+
+    def physics(self) -> dict:
+        """The keyword arguments of `robot.base_spec` this config sets."""
+        return {
+            "timestep": self.timestep,
+            "cone": self.cone,
+            "impratio": self.impratio,
+            "iterations": self.solver_iterations,
+            "ls_iterations": self.ls_iterations,
+            "tolerance": self.solver_tolerance,
+        }
 
     @property
     def substeps(self) -> int:

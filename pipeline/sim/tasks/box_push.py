@@ -96,7 +96,7 @@ class BoxPush(Task):
     def build_spec(self) -> mujoco.MjSpec:
         cfg = self.cfg
         self.target_shape = ObjectShape("box", (cfg.box_side,) * 3)
-        spec = base_spec(cfg.timestep)
+        spec = base_spec(**cfg.physics())
         spec.stat.extent = 8.0
         spec.stat.center = [0, 0, 0]
         spec.worldbody.add_geom(

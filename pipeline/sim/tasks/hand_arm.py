@@ -96,7 +96,7 @@ class HandArmTask(Task):
 
     def build_spec(self) -> mujoco.MjSpec:
         """Robot plus ground plane; subclasses add their scene in `build_scene`."""
-        spec = base_spec(self.cfg.timestep)
+        spec = base_spec(**self.cfg.physics())
         spec.worldbody.add_geom(
             name="floor",
             type=mujoco.mjtGeom.mjGEOM_PLANE,
