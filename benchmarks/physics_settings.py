@@ -175,9 +175,9 @@ def main() -> None:
     for task, rows in results.items():
         base = rows[ref_name]["physics_control_steps_per_s"]
         for name, r in rows.items():
-            teacher = " / ".join(
-                f"{r[f'teacher_ratio_n{n}']:.2f}" for n in args.teacher_envs
-            ) or "-"
+            teacher = (
+                " / ".join(f"{r[f'teacher_ratio_n{n}']:.2f}" for n in args.teacher_envs) or "-"
+            )
             print(
                 f"| {task} | {name} | {r['physics_control_steps_per_s'] / base:.2f} | {teacher} | "
                 f"{r['success']:.2f} ({r['episodes']} ep.) | {r['unstable_resets']} | "
