@@ -388,6 +388,7 @@ class TeacherRun:
                 )
                 tally["ep_return"][done] = 0.0
             tally["steps"] += 1
+            tally["unstable"] += res.info["unstable_resets"]
             obs = res.privileged
         buf = ppo.buffer  # the rollout's observations, actions (as sent: clamped) and dones
         bonus, terms = self.bonus.compute_rollout(
@@ -429,7 +430,7 @@ class TeacherRun:
                 self.sim, torch.Generator().manual_seed(cfg.seed + 7919 * self.iteration)
             )
         tally = {"ep_return": torch.zeros(cfg.num_envs), "recent": deque(maxlen=RECENT)}
-        tally |= {"bonus": 0.0, "contact": 0.0, "terms": {}, "steps": 0}
+        tally |= {"bonus": 0.0, "contact": 0.0, "terms": {}, "steps": 0, "unstable": 0}
         self._t_start = time.perf_counter()
         last_ckpt, sr = time.perf_counter(), float("nan")
         # Torch threads for everything (policy, PPO, the bonus and its hash training): with
@@ -479,12 +480,14 @@ class TeacherRun:
                     "episode_return": sum(r for _, r in recent) / len(recent) if recent else None,
                     "bonus/total": tally["bonus"] / steps,
                     "task/contact_rate": tally["contact"] / steps,
+                    # Copies reset for unstable physics, per copy-step (see BatchedSim).
+                    "sim/unstable_rate": tally["unstable"] / (steps * cfg.num_envs),
                     **{f"bonus/{k}": v / steps for k, v in tally["terms"].items()},
                     "steps_per_s": per_iter / (t2 - t0),
                     "rollout_s": t1 - t0,
                     "update_s": t2 - t1,
                 }
-                tally |= {"bonus": 0.0, "contact": 0.0, "terms": {}, "steps": 0}
+                tally |= {"bonus": 0.0, "contact": 0.0, "terms": {}, "steps": 0, "unstable": 0}
                 maybe_evaluate(rec)
                 log.add({"step": self.step, "iteration": self.iteration, **rec})
                 if "eval_success" in rec:

@@ -44,6 +44,7 @@ def test_cli_teacher_runs_end_to_end(tmp_path, capsys):
     assert "bonus/contact_reward" in recs[1] and "bonus_update/coverage" in recs[1]
     # Every method logs the hand's contact rate; the explorer's (distance and force) is a subset.
     assert 0.0 <= recs[1]["bonus/contact_rate"] <= recs[1]["task/contact_rate"] <= 1.0
+    assert recs[1]["sim/unstable_rate"] == 0.0  # copies reset for unstable physics (none here)
     out = capsys.readouterr().out
     assert "best success" in out and str(d / "learning_curve.png") in out
     assert str(d / "coverage.png") in out
