@@ -29,7 +29,9 @@ from pipeline.distill.student import Student, latest_student, save_student
 from pipeline.sim.tasks import DEFAULT_TASK
 from pipeline.teacher.checkpoint import CheckpointError
 
-TARGETS = {"period_p99_dev_ms": 2.0, "latency_p99_ms": 30.0, "overruns": 0}
+# Issue 21's targets: on the loop's own part of the latency (its work from tick to send), not
+# the camera's delivery delay, which is a property of the rig.
+TARGETS = {"period_p99_dev_ms": 1.0, "tick_to_send_p99_ms": 10.0, "overruns": 0}
 
 
 def student_path(arg: str | None, tmp: Path) -> tuple[Path, str]:
@@ -136,10 +138,10 @@ def main() -> None:
             f"{s['period_p99_dev_ms']:.2f} ms | sensor-to-action p50 {s['latency_p50_ms']:.1f} / "
             f"p99 {s['latency_p99_ms']:.1f} ms (newest frame's age at the tick p50 "
             f"{s['frame_age_at_tick_p50_ms']:.1f} / p99 {s['frame_age_at_tick_p99_ms']:.1f}) | "
-            f"arrival-to-send p50 "
-            f"{s['arrival_to_send_p50_ms']:.1f} / p99 {s['arrival_to_send_p99_ms']:.1f} ms | "
-            f"tick-to-send p50 {s['tick_to_send_p50_ms']:.1f} / p99 {s['tick_to_send_p99_ms']:.1f}"
-            f" ms | overruns {s['overruns']} | holds {s['holds']}"
+            f"split p50 / p99: camera delay {s['camera_delay_p50_ms']:.1f} / "
+            f"{s['camera_delay_p99_ms']:.1f}, wait {s['wait_p50_ms']:.1f} / "
+            f"{s['wait_p99_ms']:.1f}, loop work {s['tick_to_send_p50_ms']:.1f} / "
+            f"{s['tick_to_send_p99_ms']:.1f} ms | overruns {s['overruns']} | holds {s['holds']}"
         )
     print("  targets: " + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in met.items()))
     out = Path(args.out)

@@ -409,6 +409,21 @@ def timing_stats(records: Sequence[TickRecord], rate_hz: float) -> dict[str, Any
             if any(v is not None for v in r.frame_received.values())
         ]
     )
+    # The latency split in three, for the newest frame each sent tick used (the parts add up to
+    # `latency`): camera delay (capture -> delivery: the rig's, not the loop's), wait (delivery ->
+    # the tick that uses it) and the loop's own work (tick -> send: cloud, inference, safety).
+    camera_delay, wait = [], []
+    for r in sent:
+        used = [
+            (stamp, r.frame_received.get(name))
+            for name, stamp in r.frame_stamps.items()
+            if stamp is not None and r.frame_received.get(name) is not None
+        ]
+        if used:
+            stamp, received = max(used)
+            camera_delay.append(received - stamp)
+            wait.append(r.start - received)
+    camera_delay, wait = _ms(camera_delay), _ms(wait)
     holds = [r for r in records if r.held]
     reasons = Counter((r.hold_reason or "").split(":")[0] for r in holds)
     limited = Counter(k for r in records for k in r.limited)
@@ -432,6 +447,10 @@ def timing_stats(records: Sequence[TickRecord], rate_hz: float) -> dict[str, Any
         "frame_age_at_tick_p99_ms": _pct(age, 99),
         "arrival_to_send_p50_ms": _pct(arrival, 50),
         "arrival_to_send_p99_ms": _pct(arrival, 99),
+        "camera_delay_p50_ms": _pct(camera_delay, 50),
+        "camera_delay_p99_ms": _pct(camera_delay, 99),
+        "wait_p50_ms": _pct(wait, 50),
+        "wait_p99_ms": _pct(wait, 99),
         "tick_to_send_p50_ms": _pct(compute, 50),
         "tick_to_send_p99_ms": _pct(compute, 99),
         "tick_to_send_max_ms": float(compute.max()) if len(compute) else None,
@@ -453,7 +472,8 @@ def format_timing(stats: dict[str, Any]) -> str:
     return (
         f"period {f('period_mean_ms', 2)} ms mean, p99 dev {f('period_p99_dev_ms', 2)} ms; "
         f"sensor-to-action p50 {f('latency_p50_ms')} / p99 {f('latency_p99_ms')} ms "
-        f"(tick-to-send p99 {f('tick_to_send_p99_ms')} ms); "
+        f"= camera delay p50 {f('camera_delay_p50_ms')} + wait {f('wait_p50_ms')} + loop work "
+        f"{f('tick_to_send_p50_ms')} (loop work p99 {f('tick_to_send_p99_ms')} ms); "
         f"overruns {stats['overruns']}, holds {stats['holds']}"
     )
 

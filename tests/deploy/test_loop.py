@@ -442,3 +442,27 @@ def test_a_phase_locked_loop_sees_frames_no_older_than_the_delivery_delay(lock):
         assert ages.min() >= 0.015
     else:  # a free phase: tick 0 one period after the warm-up, at whatever phase that is
         assert ages.max() < 0.035 + 1 / 30 + 0.003
+
+
+def test_timing_splits_latency_into_camera_delay_wait_and_loop_work():
+    from pipeline.deploy.loop import TickRecord
+    from pipeline.deploy.recorder import format_timing, timing_stats
+
+    records = []
+    for i in range(20):
+        t = 0.1 * i
+        rec = TickRecord(index=i, deadline=t, start=t + 0.001, skipped=0)
+        # Two cameras: the newer frame (captured 30 ms before the tick, delivered 20 ms later)
+        # is the one the latency and its split follow.
+        rec.frame_stamps = {"a": t - 0.030, "b": t - 0.050}
+        rec.frame_received = {"a": t - 0.010, "b": t - 0.040}
+        rec.sent = rec.start + 0.004
+        records.append(rec)
+    s = timing_stats(records, 10.0)
+    assert s["camera_delay_p50_ms"] == pytest.approx(20.0)
+    assert s["wait_p50_ms"] == pytest.approx(11.0)
+    assert s["tick_to_send_p50_ms"] == pytest.approx(4.0)
+    parts = s["camera_delay_p50_ms"] + s["wait_p50_ms"] + s["tick_to_send_p50_ms"]
+    assert parts == pytest.approx(s["latency_p50_ms"])  # the three parts add up to it
+    line = format_timing(s)
+    assert "camera delay p50 20.0 + wait 11.0 + loop work 4.0" in line
