@@ -341,3 +341,68 @@ def episode_frames(root: Path, index: int, needs: tuple[str, ...], what: str):
         )
     sub = hf.select(rows.tolist())
     return sub, np.argsort(np.asarray(sub["frame_index"]))
+
+
+class FrameArrays:
+    """Columns of one or more LeRobot datasets held in memory, gathered into batches by index.
+
+    A student's epoch reads every frame with its history; through `LeRobotDataset.__getitem__`
+    that is about 30 ms a frame on this machine (one query per frame and history step), more
+    than the network's forward and backward pass. Here the columns are read once, straight from
+    the datasets' Arrow tables, and a batch is one numpy gather. The history is LeRobot's:
+    frame t stacks frames t - (history - 1) ... t of its episode, an episode's first frame
+    standing in for the ones before it (tests check the two agree). Memory: about 16 KB a frame
+    (1 GB per 60k frames).
+    """
+
+    def __init__(self, datasets, keys: tuple[str, ...], history: int, history_keys=()):
+        import pyarrow as pa
+        import pyarrow.compute as pc
+
+        self.keys, self.history, self.history_keys = keys, history, set(history_keys)
+        cols: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+        starts, self.offsets = [], [0]
+        for ds in datasets:
+            n = len(ds.hf_dataset)
+            table = ds.hf_dataset.with_format("arrow")[0:n]
+            for k in keys:
+                shape = tuple(ds.features[k]["shape"])
+                col = table.column(k).combine_chunks()
+                if isinstance(col.type, pa.ExtensionType):  # HF's ArrayND: lists underneath
+                    col = col.storage
+                while hasattr(col.type, "value_type"):  # (fixed-size) lists of lists ...
+                    col = pc.list_flatten(col)
+                cols[k].append(col.to_numpy(zero_copy_only=False).reshape(n, *shape))
+            ep = table.column("episode_index").to_numpy()
+            frame = table.column("frame_index").to_numpy()
+            if len(ep) and (
+                np.any(np.diff(ep) < 0) or np.any(np.diff(frame)[np.diff(ep) == 0] != 1)
+            ):
+                raise DatasetError("frames are not stored in episode order; cannot gather history")
+            first = np.r_[True, np.diff(ep) != 0]  # an episode's first row
+            starts.append(
+                self.offsets[-1] + np.maximum.accumulate(np.where(first, np.arange(n), 0))
+            )
+            self.offsets.append(self.offsets[-1] + n)
+        self.columns = {k: np.concatenate(v) for k, v in cols.items()}
+        self.episode_start = np.concatenate(starts)
+
+    def __len__(self) -> int:
+        return self.offsets[-1]
+
+    def index(self, source: np.ndarray, row: np.ndarray) -> np.ndarray:
+        """Global rows of (dataset number, row in that dataset) pairs."""
+        return np.asarray(self.offsets)[source] + row
+
+    def batch(self, rows: np.ndarray):
+        """{key: torch (B, ...)} of the global `rows`; history keys as (B, history, ...)."""
+        import torch
+
+        rows = np.asarray(rows)
+        back = np.arange(-(self.history - 1), 1)
+        hist = np.maximum(rows[:, None] + back, self.episode_start[rows][:, None])  # (B, H)
+        out = {}
+        for k in self.keys:
+            idx = hist if (k in self.history_keys and self.history > 1) else rows
+            out[k] = torch.from_numpy(self.columns[k][idx])
+        return out

@@ -1,9 +1,10 @@
 """`pipeline distill`: behaviour cloning of the PointNet student on a collected dataset.
 
-Reads the LeRobot dataset with LeRobot's loader (`delta_timestamps` for the two-step history),
-splits train / validation by episode, augments point clouds (jitter, point drop, a small
-rigid perturbation standing in for extrinsic error), trains with an L1 loss on normalised
-actions, and writes under <out> (default data/students/<task>/):
+Opens the LeRobot dataset with LeRobot's loader and holds its columns in memory
+(`dataset.FrameArrays`: LeRobot's two-step history gathered by index, 1000x cheaper than its
+per-frame queries), splits train / validation by episode, augments point clouds (jitter,
+point drop, a small rigid perturbation standing in for extrinsic error), trains with an L1
+loss on normalised actions, and writes under <out> (default data/students/<task>/):
     student.safetensors   the best student by validation loss (weights, normalisation, config)
     last.safetensors      the latest epoch with its optimiser (for --resume)
     metrics.jsonl         per-epoch losses (and the closed-loop evaluation)
@@ -24,7 +25,7 @@ import numpy as np
 import torch
 
 from pipeline.config import check_finite, check_range, output_folder
-from pipeline.distill.dataset import STATE_FILE, DatasetError, load_dataset
+from pipeline.distill.dataset import STATE_FILE, DatasetError, FrameArrays, load_dataset
 from pipeline.distill.student import Student, StudentConfig, load_student, save_student
 from pipeline.interrupt import Interrupted, StopRequests, resume_command
 from pipeline.teacher.checkpoint import (
@@ -162,15 +163,19 @@ def augment(points: torch.Tensor, cfg: DistillConfig, gen: torch.Generator) -> t
     return out
 
 
-def _batches(sources: list, pairs: np.ndarray, batch_size: int):
-    """Stacked (points (B, H, P, 4), proprio (B, H, J), action (B, A)) from LeRobot items;
-    pairs (K, 2) name (source dataset, frame index)."""
-    for i in range(0, len(pairs), batch_size):
-        items = [sources[int(d)][int(j)] for d, j in pairs[i : i + batch_size]]
+_OBS = ("observation.point_cloud", "observation.state")
+
+
+def _batches(frames: FrameArrays, pairs: np.ndarray, batch_size: int):
+    """Stacked (points (B, H, P, 4), proprio (B, H, J), action (B, A)) from the in-memory
+    frames; pairs (K, 2) name (source dataset, frame index)."""
+    rows = frames.index(pairs[:, 0], pairs[:, 1])
+    for i in range(0, len(rows), batch_size):
+        b = frames.batch(rows[i : i + batch_size])
         yield (
-            torch.stack([it["observation.point_cloud"] for it in items]).float(),
-            torch.stack([it["observation.state"] for it in items]).float(),
-            torch.stack([it["action"] for it in items]).float(),
+            b["observation.point_cloud"].float(),
+            b["observation.state"].float(),
+            b["action"].float(),
         )
 
 
@@ -218,13 +223,13 @@ def train_student(
     order = rng.permutation(n_ep)
     n_val = max(1, round(cfg.val_fraction * n_ep))
     val_eps, train_eps = sorted(order[:n_val].tolist()), sorted(order[n_val:].tolist())
-    ds = load_dataset(root, history=student_cfg.history)
     ep_index = np.asarray(plain.hf_dataset["episode_index"]).reshape(-1)
     train_idx = np.flatnonzero(np.isin(ep_index, train_eps))
     val_idx = np.flatnonzero(np.isin(ep_index, val_eps))
-    sources = [ds] + [load_dataset(x, history=student_cfg.history) for x in extra]
+    sources = [plain] + [load_dataset(x) for x in extra]  # history: FrameArrays gathers it
     for x in sources[1:]:
         check_features(x, student_cfg)
+    frames = FrameArrays(sources, (*_OBS, "action"), student_cfg.history, history_keys=_OBS)
     train_pairs = np.concatenate(
         [np.stack([np.zeros_like(train_idx), train_idx], 1)]
         + [
@@ -277,7 +282,7 @@ def train_student(
                 : steps_per_epoch * cfg.batch_size
             ]
             tl, tn = 0.0, 0
-            for pts, q, act in _batches(sources, perm, cfg.batch_size):
+            for pts, q, act in _batches(frames, perm, cfg.batch_size):
                 target = (act - model.action_mean) / model.action_std
                 loss = (model(augment(pts, cfg, gen), q) - target).abs().mean()
                 opt.zero_grad()
@@ -294,7 +299,7 @@ def train_student(
             model.eval()
             vl, vn = 0.0, 0
             with torch.no_grad():
-                for pts, q, act in _batches(sources, val_pairs, cfg.batch_size):
+                for pts, q, act in _batches(frames, val_pairs, cfg.batch_size):
                     target = (act - model.action_mean) / model.action_std
                     vl += float((model(pts, q) - target).abs().mean()) * len(act)
                     vn += len(act)

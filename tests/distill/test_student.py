@@ -116,3 +116,26 @@ def test_dagger_round_labels_student_rollouts_and_retrains(tiny_dataset, tmp_pat
     assert labelled.num_episodes == 2 and labelled.num_frames == round1["frames"]
     assert tuple(labelled[0]["action"].shape) == (22,)
     assert "DAgger round 1" in capsys.readouterr().out
+
+
+def test_in_memory_frames_match_lerobots_items_with_history(tiny_dataset):
+    """The batches distill trains on are LeRobot's own items, history padding included."""
+    import numpy as np
+
+    from pipeline.distill.dataset import FrameArrays, load_dataset
+
+    keys = ("observation.point_cloud", "observation.state")
+    ds = load_dataset(tiny_dataset, history=2)
+    plain = load_dataset(tiny_dataset)
+    frames = FrameArrays([plain, plain], (*keys, "action"), 2, history_keys=keys)
+    assert len(frames) == 2 * len(ds)
+    rows = np.arange(len(ds))
+    for source in (0, 1):  # the second copy: offsets into a second dataset
+        b = frames.batch(frames.index(np.full(len(ds), source), rows))
+        for i in rows:
+            item = ds[int(i)]
+            for k in (*keys, "action"):
+                assert torch.equal(b[k][i], item[k]), (k, int(i))
+    first = int(np.flatnonzero(np.asarray(plain.hf_dataset["frame_index"]) == 0)[1])
+    b = frames.batch(np.array([first]))  # an episode's first frame stands in for the one before
+    assert torch.equal(b["observation.state"][0, 0], b["observation.state"][0, 1])
