@@ -49,7 +49,28 @@ if [[ -f "$STUDENTS/$TASK/last.safetensors" ]]; then RESUME=(--resume); fi
 "$PIPELINE" distill --dataset "$OUT/datasets/$TASK" --teacher "$TEACHER" \
   --out "$STUDENTS/$TASK" --epochs "$EPOCHS" --eval-episodes "$EVAL_EPISODES" "${RESUME[@]}"
 
-stage "5/5 deploy --dry-run: the student on the simulated rig"
-"$PIPELINE" deploy --dry-run --task "$TASK" --students-root "$STUDENTS" \
-  --out "$OUT/deploy/$(date +%Y%m%d-%H%M%S)"
+# The dry run deploys the committed full student when there is one (data/checkpoints/README.md
+# says how it was made and what it scored); else the demo's own short one from stage 4.
+FULL_STUDENT=data/checkpoints/${TASK}_student.safetensors
+if [[ -f "$FULL_STUDENT" ]]; then
+  stage "5/5 deploy --dry-run: the committed full student ($FULL_STUDENT) on the simulated rig"
+  "$PIPELINE" deploy --dry-run --task "$TASK" --student "$FULL_STUDENT" \
+    --out "$OUT/deploy/$(date +%Y%m%d-%H%M%S)"
+else
+  stage "5/5 deploy --dry-run: the demo's student on the simulated rig"
+  "$PIPELINE" deploy --dry-run --task "$TASK" --students-root "$STUDENTS" \
+    --out "$OUT/deploy/$(date +%Y%m%d-%H%M%S)"
+fi
 stage "done"
+if [[ -f "$STUDENTS/$TASK/eval.json" ]]; then
+  .venv/bin/python - "$STUDENTS/$TASK/eval.json" "$EPISODES" "$EPOCHS" <<'PY'
+import json, sys
+ev = json.load(open(sys.argv[1]))
+print(f"demo's own student ({sys.argv[2]} episodes, {sys.argv[3]} epochs): "
+      f"{100 * ev['student_success']:.0f}% closed loop against the teacher's "
+      f"{100 * ev['teacher_success']:.0f}% on the same episodes (stage 4)")
+PY
+fi
+if [[ -f "$FULL_STUDENT" ]]; then
+  echo "deployed: the committed full student $FULL_STUDENT (its figures: data/checkpoints/README.md)"
+fi
