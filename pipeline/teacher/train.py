@@ -161,6 +161,11 @@ def evaluate(model, task: str, num_envs: int, seed: int, threads: int) -> dict[s
     return {"eval_success": float(success.float().mean()), "eval_return": float(ret.mean())}
 
 
+def _per_iteration_tally() -> dict:
+    """The rollout tallies reset after every iteration's log line."""
+    return {"bonus": 0.0, "contact": 0.0, "terms": {}, "steps": 0, "unstable": 0}
+
+
 class _Log:
     """metrics.jsonl + TensorBoard; on resume both drop what came after the checkpoint."""
 
@@ -430,7 +435,7 @@ class TeacherRun:
                 self.sim, torch.Generator().manual_seed(cfg.seed + 7919 * self.iteration)
             )
         tally = {"ep_return": torch.zeros(cfg.num_envs), "recent": deque(maxlen=RECENT)}
-        tally |= {"bonus": 0.0, "contact": 0.0, "terms": {}, "steps": 0, "unstable": 0}
+        tally |= _per_iteration_tally()
         self._t_start = time.perf_counter()
         last_ckpt, sr = time.perf_counter(), float("nan")
         # Torch threads for everything (policy, PPO, the bonus and its hash training): with
@@ -487,7 +492,7 @@ class TeacherRun:
                     "rollout_s": t1 - t0,
                     "update_s": t2 - t1,
                 }
-                tally |= {"bonus": 0.0, "contact": 0.0, "terms": {}, "steps": 0, "unstable": 0}
+                tally |= _per_iteration_tally()
                 maybe_evaluate(rec)
                 log.add({"step": self.step, "iteration": self.iteration, **rec})
                 if "eval_success" in rec:
