@@ -3,11 +3,14 @@
 On retrieval, where the box walls stand between the hand and most of the object, states come
 from the scripted hook-and-lift (`HookAndLift`) with noise on its actions: hands above, beside
 and inside the box, touching the object and not. Per step and finger the energy Phi_f is
-computed with `occlusion="point"` (exact) and `"region"` (one ray per region centre) on the same
-inputs and counts; printed: the share of finger-steps that matter (Phi_f above 1% of the run's
-mean) whose region value is more than 1% off, the mean relative error there, and the time of
-each mode's energy against the simulation step (all interleaved in one run, so the ratios see
-the same machine load). Counts are those of a ContactExplorer that has seen the rollout so far,
+computed three ways on the same inputs and counts: the paper's test on every term (the
+reference), `occlusion="point"` as configured (per surface point, terms too small to matter
+skipped: `occlusion_skip`, `occlusion_floor`) and `"region"` (one ray per region centre).
+Printed per mode: the share of finger-steps that matter (Phi_f above 1% of the run's mean)
+whose value is more than 1% off the reference, the largest and mean relative error there, and
+the time of each mode's energy against the simulation step (all interleaved in one run, so the
+ratios see the same machine load). `--noise 1` is close to random actions (the hand mostly far
+from the object). Counts are those of a ContactExplorer that has seen the rollout so far,
 so g(C) varies over regions as in training.
 """
 
@@ -37,6 +40,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--noise", type=float, default=0.3, help="uniform action noise")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--skip", type=float, default=None, help="occlusion_skip of the point mode")
+    ap.add_argument("--floor", type=float, default=None, help="occlusion_floor of the point mode")
     ap.add_argument("--out", default="data/benchmarks/occlusion_modes.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -46,8 +51,22 @@ def main() -> None:
     res = sim.reset()
     policy = HookAndLift(sim)
     gen = torch.Generator().manual_seed(args.seed)
-    phis = {"point": [], "region": []}
-    times = {"step": [], "point": [], "region": []}
+    base_cfg = bonus.cfg
+    # The paper's test on every term (the reference), and the two modes as configured.
+    configs = {
+        "exact": dataclasses.replace(
+            base_cfg, occlusion="point", occlusion_skip=0.0, occlusion_floor=0.0
+        ),
+        "point": dataclasses.replace(
+            base_cfg,
+            occlusion="point",
+            occlusion_skip=base_cfg.occlusion_skip if args.skip is None else args.skip,
+            occlusion_floor=base_cfg.occlusion_floor if args.floor is None else args.floor,
+        ),
+        "region": dataclasses.replace(base_cfg, occlusion="region"),
+    }
+    phis = {mode: [] for mode in configs}
+    times = {"step": []} | {mode: [] for mode in configs}
     for t in range(args.steps):
         a = policy()
         a = (a + args.noise * (2 * torch.rand(a.shape, generator=gen) - 1)).clamp(-1, 1)
@@ -59,46 +78,50 @@ def main() -> None:
         n, f = contact.shape
         kp = local["keypoints"].gather(1, l_f[..., None].expand(n, f, 3))
         kpn = local["keypoint_normals"].gather(1, l_f[..., None].expand(n, f, 3))
-        for mode in ("point", "region"):
-            bonus.cfg = dataclasses.replace(bonus.cfg, occlusion=mode)
+        for mode, cfg in configs.items():
+            bonus.cfg = cfg
             t0 = time.perf_counter()
             phi = bonus.energy(s, kp, kpn, scale, local.get("obstacles"))
             times[mode].append(time.perf_counter() - t0)
             phis[mode].append(phi)
+        bonus.cfg = base_cfg
         bonus.compute(ex, res.terminated | res.truncated)  # counts evolve as in training
         if t % 16 == 15:
             bonus.update()
     sim.close()
-    point, region = torch.stack(phis["point"]), torch.stack(phis["region"])
-    matters = point > 0.01 * point.mean()
-    rel = (region - point).abs() / point.clamp_min(1e-12)
-    off = (rel > 0.01) & matters
+    exact = torch.stack(phis["exact"])
+    matters = exact > 0.01 * exact.mean()
     step = statistics.median(times["step"])
-    r = {
-        "finger_steps_that_matter": int(matters.sum()),
-        "share_off_by_more_than_1pct": float(off.sum() / matters.sum().clamp_min(1)),
-        "mean_rel_error_where_it_matters": float(rel[matters].mean()) if matters.any() else 0.0,
-        "region_zeroes_a_live_finger": float(((region == 0) & matters).sum() / matters.sum()),
-        "total_energy_ratio_region_over_point": float(region.sum() / point.sum()),
-        "step_ms": 1e3 * step,
-        "point_ms": 1e3 * statistics.median(times["point"]),
-        "region_ms": 1e3 * statistics.median(times["region"]),
-    }
-    r["point_over_step"] = r["point_ms"] / r["step_ms"]
-    r["region_over_step"] = r["region_ms"] / r["step_ms"]
+    r = {"finger_steps_that_matter": int(matters.sum()), "step_ms": 1e3 * step}
+    for mode in ("point", "region"):
+        got = torch.stack(phis[mode])
+        rel = (got - exact).abs() / exact.clamp_min(1e-12)
+        r[mode] = {
+            "share_off_by_more_than_1pct": float(((rel > 0.01) & matters).sum() / matters.sum()),
+            "max_rel_error_where_it_matters": float(rel[matters].max()) if matters.any() else 0.0,
+            "mean_rel_error_where_it_matters": float(rel[matters].mean()) if matters.any() else 0.0,
+            "zeroes_a_live_finger": float(((got == 0) & matters).sum() / matters.sum()),
+            "max_abs_error": float((got - exact).abs().max()),
+            "ms": 1e3 * statistics.median(times[mode]),
+        }
+        r[mode]["over_step"] = r[mode]["ms"] / r["step_ms"]
+    r["exact_ms"] = 1e3 * statistics.median(times["exact"])
     print(
-        f"{args.task} N={args.num_envs}, {args.steps} steps of noisy hook-and-lift: "
-        f"{r['finger_steps_that_matter']} finger-steps with energy; region centres are >1% off "
-        f"the per-point value on {100 * r['share_off_by_more_than_1pct']:.1f}% of them "
-        f"(mean error {100 * r['mean_rel_error_where_it_matters']:.1f}%, "
-        f"{100 * r['region_zeroes_a_live_finger']:.1f}% zeroed; total energy ratio "
-        f"{r['total_energy_ratio_region_over_point']:.3f})"
+        f"{args.task} N={args.num_envs}, {args.steps} steps of hook-and-lift with action noise "
+        f"{args.noise}: {r['finger_steps_that_matter']} finger-steps with energy (above 1% of "
+        f"the mean), against the paper's test on every term:"
     )
-    print(
-        f"energy per step: point {r['point_ms']:.2f} ms ({100 * r['point_over_step']:.1f}% of the "
-        f"{r['step_ms']:.1f} ms step), region {r['region_ms']:.2f} ms "
-        f"({100 * r['region_over_step']:.1f}%)"
-    )
+    for mode in ("point", "region"):
+        m = r[mode]
+        print(
+            f"  {mode:6s}: >1% off on {100 * m['share_off_by_more_than_1pct']:.2f}% of them "
+            f"(max {100 * m['max_rel_error_where_it_matters']:.3f}%, mean "
+            f"{100 * m['mean_rel_error_where_it_matters']:.3f}%, zeroed "
+            f"{100 * m['zeroes_a_live_finger']:.1f}%, largest absolute error "
+            f"{m['max_abs_error']:.2e}); {m['ms']:.2f} ms a step = "
+            f"{100 * m['over_step']:.1f}% of the {r['step_ms']:.1f} ms simulation step"
+        )
+    print(f"  (every term tested: {r['exact_ms']:.2f} ms)")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"args": vars(args), "results": r}, indent=2))

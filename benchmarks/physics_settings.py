@@ -1,6 +1,7 @@
 """Physics settings side by side: speed and fidelity of each against today's, in one run.
 
-Each setting is a set of task options (`TaskConfig`: timestep, cone, impratio, solver caps),
+Each setting is a set of task options (`TaskConfig`: timestep, integrator, cone, impratio,
+solver caps),
 so a teacher can train on any of them (`--task "retrieval:timestep=0.01"`). Per task and
 setting this prints:
 
@@ -47,6 +48,9 @@ SETTINGS = {
     "line-search cap 10": {"ls_iterations": 10},
     "pyramidal cones": {"cone": "pyramidal"},
     "impratio 1": {"impratio": 1.0},
+    "implicit integrator": {"integrator": "implicit"},
+    "implicit, timestep 1/150 s": {"integrator": "implicit", "timestep": 1 / 150},
+    "implicit, timestep 10 ms": {"integrator": "implicit", "timestep": 0.01},
 }
 POLICIES = {"singulation": PressAndDrag, "retrieval": HookAndLift, "grasping": HandlePinch}
 STEP_TIMER = int(mujoco.mjtTimer.mjTIMER_STEP)

@@ -20,6 +20,7 @@ import argparse
 from collections.abc import Callable
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import torch
 
@@ -147,6 +148,32 @@ def compare(
             err = float(np.nanmax(np.abs(b - a)))
             problems.append(f"{k}: differs from step {t} on (max abs difference {err:.3g})")
     return problems
+
+
+def replay_spin(spec: str, fixture: dict[str, np.ndarray]) -> tuple[float, bool]:
+    """Replay recorded control steps of the retrieval object (`scripts/record_spin_fixture.py`:
+    its mass, inertia, MuJoCo's integration state before the first step and each step's
+    actuator targets) on a fresh model of task `spec`: the largest angular speed of the object
+    (rad/s) and whether MuJoCo flagged a bad qpos, qvel or qacc on the way."""
+    from pipeline.sim.tasks import make_task
+
+    task = make_task(spec)
+    m = task.model
+    m.body_mass[task.target_body] = fixture["mass"]
+    m.body_inertia[task.target_body] = fixture["inertia"]
+    d = mujoco.MjData(m)
+    mujoco.mj_setState(m, d, fixture["states"][0], mujoco.mjtState.mjSTATE_INTEGRATION)
+    dof = task.target_dof
+    spin, flagged = 0.0, False
+    for ctrl in fixture["ctrls"]:
+        d.ctrl[:] = ctrl
+        for _ in range(task.cfg.substeps):
+            mujoco.mj_step(m, d)
+            spin = max(spin, float(np.linalg.norm(d.qvel[dof + 3 : dof + 6])))
+            flagged |= any(d.warning[w].number for w in range(3))  # bad qpos, qvel, qacc
+            if flagged or not np.isfinite(spin):
+                return float("inf"), True
+    return spin, flagged
 
 
 def main() -> None:

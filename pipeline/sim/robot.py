@@ -78,6 +78,13 @@ XARM7_HOME: tuple[float, ...] = (0.0, -0.247, 0.0, 0.909, 0.0, 1.156, 0.0)
 # Collision bits: the scene collides with everything; the robot's geoms collide with the scene
 # but not with each other; with HandConfig.self_collision the hand's links also carry HAND_BIT
 # and touch each other (never the arm). Visual-only arm links use contype 0.
+# MuJoCo integrators by the names task configs use (`TaskConfig.integrator`).
+INTEGRATORS = {
+    "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+    "implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT,
+    "euler": mujoco.mjtIntegrator.mjINT_EULER,
+}
+
 SCENE_BIT = 1
 ROBOT_BIT = 2
 HAND_BIT = 4
@@ -550,6 +557,7 @@ def base_spec(
     cone: str = "elliptic",
     impratio: float = 5.0,
     iterations: int = 100,
+    integrator: str = "implicitfast",
     ls_iterations: int = 50,
     tolerance: float = 1e-8,
 ) -> mujoco.MjSpec:
@@ -557,8 +565,10 @@ def base_spec(
     spec = mujoco.MjSpec()
     spec.compiler.degree = False  # every angle in this package is in radians
     spec.option.timestep = timestep
-    # implicitfast integrates joint damping implicitly: stiff position servos stay stable at 5 ms.
-    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    # implicitfast integrates joint damping implicitly: stiff position servos stay stable at 5 ms;
+    # implicit also takes the Coriolis terms' derivative (a light object set spinning stays
+    # stable: issue 15's retrieval measurements).
+    spec.option.integrator = INTEGRATORS[integrator]
     # Elliptic: no pyramid bias in sliding contacts.
     spec.option.cone = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC,
                         "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}[cone]  # fmt: skip

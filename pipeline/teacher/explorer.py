@@ -37,12 +37,19 @@ class ContactExplorerConfig:
     # delta (m) of the energy kernel; None: the task's (0.03 m on the hand tasks, as in the
     # authors' code; the paper gives none).
     kernel_scale: float | None = None
-    # The ray-box occlusion mask: once per region centre and applied to the region's points
-    # (default: within the cost budget on 2 cores, but on the authors' retrieval scene more
-    # than 1% off the exact value in a third of the finger-steps that matter), per surface
-    # point (the paper's, exact; 3-5x the cost: benchmarks/occlusion_modes.py), or off.
+    # The ray-box occlusion mask: once per region centre, applied to the region's points
+    # (default; within the bonus budget, but on the authors' retrieval scene more than 1% off
+    # the paper's value in 28-40% of the finger-steps with energy), per surface point (the
+    # paper's: within 0.1% of it, at 3-4x the cost) or off (`benchmarks/occlusion_modes.py`).
     occlusion: Literal["region", "point", "off"] = "region"
-    occlusion_skip: float = 1e-4  # terms below this fraction of a finger's energy skip the test
+    # Terms skip the ray test when below this fraction of their finger's energy (0: none). The
+    # error is not bounded relative to the result: with the large terms blocked, the skipped
+    # ones are all that is left (1e-4 put 4-7% of retrieval's finger-steps more than 1% off).
+    occlusion_skip: float = 0.0
+    # ... or below this absolute weight (direction x kernel, at most 1 per point): a finger's
+    # Phi moves by at most M times it (1e-4 for 1024 points); on retrieval within 0.1% of the
+    # paper's value on every finger-step with energy.
+    occlusion_floor: float = 1e-7
     # Progress shaping's running maximum. Paper: one per episode; authors' code: one per (copy,
     # state cluster, finger).
     max_scope: Literal["episode", "cluster_finger"] = "episode"
@@ -369,9 +376,10 @@ class ContactExplorer(Bonus):
         """w (N, F, Q) with the terms whose segment keypoint[n, f] -> ends[n, q] crosses an
         obstacle box set to zero.
 
-        Only terms above `occlusion_skip` of their finger's total are ray-tested: the others
-        change Phi_f by less than Q times that fraction whether blocked or not, and skipping
-        them is most of the saving (a hand far from most regions). With `groups` ((N, K, 8, 3)
+        Only terms above `occlusion_skip` of their finger's total and above `occlusion_floor`
+        are ray-tested: the others change Phi_f by less than Q times that fraction (or floor)
+        whether blocked or not, and skipping them is most of the saving (a hand far from most
+        regions, or from the whole object). With `groups` ((N, K, 8, 3)
         or (1, K, 8, 3): corners of a box around the ends of each surface region), a region is
         cleared against a box at once when the keypoint and all its corners lie beyond one face
         plane of the box (plane included): no segment between them enters the box, so this
@@ -379,7 +387,9 @@ class ContactExplorer(Bonus):
         above the object is outside every wall's inner plane, and of the floor only the regions
         on the object's bottom face remain.
         """
-        live = w > self.cfg.occlusion_skip * w.sum(-1, keepdim=True)
+        live = (w > self.cfg.occlusion_skip * w.sum(-1, keepdim=True)) & (
+            w > self.cfg.occlusion_floor
+        )
         ni, fi, qi = torch.nonzero(live, as_tuple=True)
         if len(ni) == 0:
             return w
@@ -397,44 +407,36 @@ class ContactExplorer(Bonus):
             group_pts = groups.expand(n, -1, -1, -1)
         bit = torch.tensor([1, 4, 16], dtype=torch.uint8)
 
-        def sides(p: torch.Tensor) -> torch.Tensor:
-            """(N, P, B) six bits per point (N, P, 3) and box: beyond its +x, ..., -z plane."""
-            local = points_in_box_frames(p.contiguous(), obstacles)
+        def sides(local: torch.Tensor) -> torch.Tensor:
+            """(N, P, B) six bits per point and box from the points in each box's frame
+            (N, P, B, 3): beyond its +x, ..., -z plane."""
             h = half[:, None]
             above = (local >= h).to(torch.uint8) * bit
             below = (local <= -h).to(torch.uint8) * (bit * 2)
             return (above + below).sum(-1, dtype=torch.uint8)
 
         c = group_pts.shape[2]
-        corner_sides = sides(group_pts.reshape(n, k * c, 3)).reshape(n, k, c, b)
+        corners = points_in_box_frames(group_pts.reshape(n, k * c, 3).contiguous(), obstacles)
+        corner_sides = sides(corners).reshape(n, k, c, b)
         apart = corner_sides[:, :, 0]
         for j in range(1, c):
             apart = apart & corner_sides[:, :, j]  # (N, K, B): planes the whole group is beyond
-        may_block = (sides(kp)[:, :, None] & apart[:, None]) == 0  # (N, F, K, B)
+        kp_local = points_in_box_frames(kp.contiguous(), obstacles)  # (N, F, B, 3)
+        may_block = (sides(kp_local)[:, :, None] & apart[:, None]) == 0  # (N, F, K, B)
         group = qi if group_of is None else group_of.index_select(0, qi)
         pair = may_block.reshape(n * f * k, b).index_select(0, (ni * f + fi) * k + group)
         ti, bi = torch.nonzero(pair, as_tuple=True)  # the (term, box) pairs to slab-test
         if len(ti) == 0:
             return w
-        # Flat gathers (one index each: far cheaper on a CPU than two-tensor indexing), then
-        # both ends in the pair's box frame, R^T (p - c) in row form (p - c) R, spelt out.
+        # Both ends of every pair in its box's frame by flat gathers (one index each: far
+        # cheaper on a CPU than two-tensor indexing) from every end in every box's frame, one
+        # batched product (cheaper than transforming the pairs one by one).
+        ends_local = points_in_box_frames(ends.contiguous(), obstacles)  # (N, Q, B, 3)
         nb = ni.index_select(0, ti)
-        box = obstacles.reshape(n * b, -1).index_select(0, nb * b + bi)  # (P, 15)
-        start = kp.reshape(n * f, 3).index_select(0, nb * f + fi.index_select(0, ti))
-        end = ends.reshape(n * q, 3).index_select(0, nb * q + qi.index_select(0, ti))
-
-        def local(p: torch.Tensor) -> torch.Tensor:
-            d = p - box[:, :3]
-            r = box[:, 6:15]
-            return torch.stack(
-                [
-                    d[:, 0] * r[:, j] + d[:, 1] * r[:, 3 + j] + d[:, 2] * r[:, 6 + j]
-                    for j in range(3)
-                ],
-                dim=1,
-            )
-
-        hit = slab_hits(local(start)[:, None], local(end)[:, None], box[:, None, 3:6])
+        start = kp_local.reshape(-1, 3).index_select(0, (nb * f + fi.index_select(0, ti)) * b + bi)
+        end = ends_local.reshape(-1, 3).index_select(0, (nb * q + qi.index_select(0, ti)) * b + bi)
+        box_half = half.reshape(n * b, 3).index_select(0, nb * b + bi)
+        hit = slab_hits(start[:, None], end[:, None], box_half[:, None])
         blocked = torch.zeros(len(ni), dtype=torch.bool)
         blocked[ti[hit]] = True
         w = w.clone()

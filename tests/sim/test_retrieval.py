@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import mujoco
 import numpy as np
 import pytest
 import torch
 
 from pipeline.sim.batch import BatchedSim
+from pipeline.sim.reference import replay_spin
 from pipeline.sim.scripted import HookAndLift
 from pipeline.sim.tasks import get_task_class, make_task, parse_task, task_config
 from pipeline.sim.tasks.retrieval import HOOK_KEYPOINT, WALLS, RetrievalConfig
@@ -126,6 +129,19 @@ def test_an_object_flung_out_of_the_scene_counts_as_unstable():
     assert res.info["unstable_resets"] == 1 and res.truncated.tolist() == [True, False]
     assert sim.step(zero).info["unstable_resets"] == 0
     sim.close()
+
+
+def test_a_light_object_pressed_on_the_wall_does_not_spin_up():
+    # The recorded state: a 78 g cuboid held against the exit wall by the hook-and-lift. Under
+    # `implicitfast` (Coriolis forces explicit) it spins up to hundreds of rad/s and is thrown
+    # out; retrieval's default integrator keeps it at a few tens.
+    assert task_config("retrieval").integrator == "implicit"
+    with np.load(Path(__file__).parent / "reference" / "retrieval_spin.npz") as f:
+        fixture = {k: f[k] for k in f.files}
+    spin, flagged = replay_spin("retrieval", fixture)
+    assert spin < 60.0 and not flagged
+    spin_fast, flagged_fast = replay_spin("retrieval:integrator=implicitfast", fixture)
+    assert spin_fast > 300.0 or flagged_fast
 
 
 def test_the_arm_pressing_on_the_scene_ends_the_episode():

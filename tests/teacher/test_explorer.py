@@ -399,3 +399,32 @@ def test_point_occlusion_culling_changes_no_term_on_the_retrieval_scene():
     want = torch.where(hit, 0.0, w)
     assert torch.equal(got, want)
     assert 0.05 < hit.float().mean() < 0.95  # the case tests something both ways
+
+
+def test_point_occlusion_skips_only_terms_below_the_floor_and_stays_within_its_bound():
+    """Terms whose weight is under `occlusion_floor` keep their value untested; every other
+    term is tested, so a finger's energy is off the every-term value by at most Q x floor."""
+    with BatchedSim("retrieval", num_envs=4, seed=0, threads=1) as sim:
+        ex = sim.reset().explore
+        ctx = explore_context(sim)
+    floor = 1e-3
+    ce = ContactExplorer(ctx, ContactExplorerConfig(occlusion="point", occlusion_floor=floor))
+    exact = ContactExplorer(
+        ctx, ContactExplorerConfig(occlusion="point", occlusion_floor=0.0, occlusion_skip=0.0)
+    )
+    boxes = ce.to_object_frame(ex)["obstacles"]
+    gen = torch.Generator().manual_seed(1)
+    n, f = 4, 4
+    kp = (torch.rand(n, f, 3, generator=gen) - 0.5) * torch.tensor([0.3, 0.3, 0.4])
+    ends = ce.points0[None].expand(n, -1, -1)
+    # Weights spanning the floor: half of the terms far below it, half well above.
+    w = torch.rand(n, f, ends.shape[1], generator=gen)
+    w[..., ::2] *= 1e-2 * floor
+    groups = ce._region_corners0[None]
+    got = ce._mask_occluded(w, kp, ends, boxes, groups=groups)
+    want = exact._mask_occluded(w, kp, ends, boxes, groups=groups)
+    small = w <= floor
+    assert torch.equal(got[small], w[small])  # untested: kept as they are
+    assert torch.equal(got[~small], want[~small])  # tested: as the every-term test
+    assert (want[small] == 0).any()  # some of the untested were in fact blocked
+    assert ((got - want).sum(-1).abs() <= w.shape[-1] * floor).all()

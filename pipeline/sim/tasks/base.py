@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from pipeline.sim.objects import ObjectShape, SurfaceModel, build_surface
+from pipeline.sim.robot import INTEGRATORS
 
 # Contacts each keypoint-carrying link reports per step: its strongest ones (a fingertip on a
 # face has 1-2, a capsule lying on an edge up to 4; weaker ones beyond these are dropped).
@@ -78,6 +79,9 @@ class TaskConfig:
     solver_iterations: int = 100  # MuJoCo's default cap (Newton uses 2-4 on our scenes)
     ls_iterations: int = 50  # line-search cap (MuJoCo's default)
     solver_tolerance: float = 1e-8  # MuJoCo's default
+    # "implicitfast" (MuJoCo's recommended default: damping implicit, Coriolis terms explicit),
+    # "implicit" (their derivative too: free bodies spinning fast stay stable) or "euler".
+    integrator: str = "implicitfast"
     episode_steps: int = 100  # control steps before truncation (10 s at 10 Hz)
     # Reward template (appendix): weights, tolerance and initial running minima.
     w_reach: float = 20.0
@@ -120,6 +124,10 @@ class TaskConfig:
             raise ValueError("episode_steps must be >= 1")
         if self.cone not in ("elliptic", "pyramidal"):
             raise ValueError(f"cone must be 'elliptic' or 'pyramidal', got {self.cone!r}")
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(
+                f"integrator must be one of {', '.join(INTEGRATORS)}, got {self.integrator!r}"
+            )
         if self.solver_iterations < 1 or self.ls_iterations < 1 or self.solver_tolerance < 0:
             raise ValueError("solver_iterations, ls_iterations >= 1 and solver_tolerance >= 0")
 
@@ -128,6 +136,7 @@ class TaskConfig:
         return {
             "timestep": self.timestep,
             "cone": self.cone,
+            "integrator": self.integrator,
             "impratio": self.impratio,
             "iterations": self.solver_iterations,
             "ls_iterations": self.ls_iterations,

@@ -72,6 +72,14 @@ class RetrievalConfig(HandArmConfig):
     # pressed by the arm sank 16 mm into a finger and left at hundreds of m/s; a stiffer
     # impedance holds it to about 2 mm (see the tests).
     object_solimp: tuple[float, float, float] = (0.95, 0.99, 0.001)
+    # The light cuboid (2-96 g, its principal inertias 1 : 2.9 : 3.2), pressed against the exit
+    # wall by the fingers, spun up under `implicitfast` (which takes the Coriolis forces
+    # explicitly) from a few to hundreds of rad/s within ten physics steps and was thrown out:
+    # 49 unstable resets in 100k scripted copy-steps, and a fifth to a third of a
+    # ContactExplorer teacher's episodes. `implicit` also integrates their derivative: none,
+    # the same scripted success (37% against 36.5%), penetration max 10 mm instead of 69; it
+    # costs 0.86x / 0.80x teacher steps/s at N = 64 / 256 (README, "Physics settings").
+    integrator: str = "implicit"
     mass_scale: Range = Range(0.01, 0.5)  # their set-up randomisation of the object's mass
     inner: tuple[float, float] = (0.10, 0.09)  # box inside, x and y
     wall_height: float = 0.16  # above the box floor
