@@ -50,9 +50,11 @@ class ContactExplorerConfig:
     # Phi moves by at most M times it (1e-4 for 1024 points); on retrieval within 0.1% of the
     # paper's value on every finger-step with energy.
     occlusion_floor: float = 1e-7
-    # Progress shaping's running maximum. Paper: one per episode; authors' code: one per (copy,
-    # state cluster, finger).
-    max_scope: Literal["episode", "cluster_finger"] = "episode"
+    # Progress shaping's running maximum. Paper: one per episode; `cluster_finger`: one per
+    # (copy, state cluster, finger); `cluster_keypoint` (authors' code): the energy at every
+    # keypoint (not only each finger's nearest), each with its own maximum per (copy, cluster),
+    # a keypoint's gain weighted 1 / (F x its finger's keypoints); contact as `cluster_finger`.
+    max_scope: Literal["episode", "cluster_finger", "cluster_keypoint"] = "episode"
     use_contact: bool = True  # False: the `energy_only` ablation
     use_energy: bool = True  # False: the `contact_only` ablation
     state_conditioned: bool = True  # False: the `single_state` ablation (one global counter)
@@ -213,10 +215,17 @@ class ContactExplorer(Bonus):
         self.register_buffer("regions", ctx.surface_regions.clone())
         idx = farthest_point_indices(ctx.surface_points, cfg.state_points)
         self.register_buffer("state_local", ctx.surface_points[idx].clone())  # (P, 3)
-        # Episodic maxima: (N,) per copy, or (N, S, F) per copy, cluster and finger.
+        # Episodic maxima: (N,) per copy, or (N, S, F) per copy, cluster and finger (the
+        # energy's (N, S, L) per keypoint under `cluster_keypoint`).
         shape = (n,) if cfg.max_scope == "episode" else (n, self.num_clusters, f)
+        self.per_keypoint = cfg.max_scope == "cluster_keypoint"
+        e_shape = (n, self.num_clusters, len(ctx.keypoint_finger)) if self.per_keypoint else shape
         self.register_buffer("best_contact", torch.zeros(shape))
-        self.register_buffer("best_energy", torch.zeros(shape))
+        self.register_buffer("best_energy", torch.zeros(e_shape))
+        # A keypoint's share of its finger's energy score: 1 / (F x keypoints of its finger).
+        per_finger = torch.bincount(ctx.keypoint_finger, minlength=f).float()
+        share = 1.0 / (f * per_finger[ctx.keypoint_finger])
+        self.register_buffer("_kp_share", share, persistent=False)
         self.register_buffer("cluster_seen", torch.zeros(self.num_clusters, dtype=torch.bool))
         sizes = torch.bincount(ctx.surface_regions, minlength=k).clamp(min=1).float()
         self.register_buffer("_region_size", sizes[:, None], persistent=False)  # (K, 1)
@@ -497,10 +506,19 @@ class ContactExplorer(Bonus):
             terms["contact_reward"] = cfg.alpha * r_c
             reward = reward + cfg.alpha * r_c
         if cfg.use_energy:
-            kp = local["keypoints"].gather(1, l_f[..., None].expand(n, f, 3))
-            kpn = local["keypoint_normals"].gather(1, l_f[..., None].expand(n, f, 3))
-            phi = self.energy(s, kp, kpn, scale, local.get("obstacles"))
-            r_e = self._shaped("best_energy", phi / f, rows, s)
+            if self.per_keypoint:  # every keypoint, with its finger's counts
+                kp, kpn = local["keypoints"], local["keypoint_normals"]
+                per_region = self.region_energy(kp, kpn, scale, local.get("obstacles"))
+                weights = self.g(self.counts[s][:, self.finger_of]).float()  # (N, L, K)
+                phi_l = (weights * per_region).sum(-1)  # (N, L)
+                score_e = phi_l * self._kp_share
+                phi = self._finger_sums(score_e) * f  # (N, F) a finger's keypoint mean
+            else:
+                kp = local["keypoints"].gather(1, l_f[..., None].expand(n, f, 3))
+                kpn = local["keypoint_normals"].gather(1, l_f[..., None].expand(n, f, 3))
+                phi = self.energy(s, kp, kpn, scale, local.get("obstacles"))
+                score_e = phi / f
+            r_e = self._shaped("best_energy", score_e, rows, s)
             terms["energy_score"] = phi.mean(1)
             terms["energy_reward"] = cfg.beta * r_e
             reward = reward + cfg.beta * r_e
@@ -568,12 +586,15 @@ class ContactExplorer(Bonus):
             c_now = running.reshape(-1)[step[:, None] * cells + cell]  # (T*N, F)
             score_c = contact.float() * self.g(c_now).float() / f
         if cfg.use_energy:
-            kp = local["keypoints"].gather(1, l_f[..., None].expand(-1, f, 3))
-            kpn = local["keypoint_normals"].gather(1, l_f[..., None].expand(-1, f, 3))
+            if self.per_keypoint:
+                kp, kpn = local["keypoints"], local["keypoint_normals"]
+            else:
+                kp = local["keypoints"].gather(1, l_f[..., None].expand(-1, f, 3))
+                kpn = local["keypoint_normals"].gather(1, l_f[..., None].expand(-1, f, 3))
             boxes = local.get("obstacles")
             # In chunks of about one step's rows: the (rows*F, M) intermediates then stay in
             # the cache (one (T*N*F, M) pass is slower than T passes over a step's rows).
-            chunk = max(1, self.energy_chunk // f)
+            chunk = max(1, self.energy_chunk // kp.shape[1])
             per_region = torch.cat(
                 [
                     self.region_energy(
@@ -584,9 +605,15 @@ class ContactExplorer(Bonus):
                     )
                     for i in range(0, t_len * n, chunk)
                 ]
-            )  # (T*N, F, K)
+            )  # (T*N, F, K), or (T*N, L, K) per keypoint
             weights = running.reshape(t_len, -1, f * k)[step, s].reshape(-1, f, k)
-            phi = (self.g(weights).float() * per_region).sum(-1)  # (T*N, F)
+            if self.per_keypoint:
+                weights = weights[:, self.finger_of]  # each keypoint its finger's counts
+                score_e = (self.g(weights).float() * per_region).sum(-1) * self._kp_share
+                phi = self._finger_sums(score_e) * f  # (T*N, F)
+            else:
+                phi = (self.g(weights).float() * per_region).sum(-1)  # (T*N, F)
+                score_e = phi / f
         rows = torch.arange(n)
         r_c, r_e = torch.zeros(t_len, n), torch.zeros(t_len, n)
         for t in range(t_len):  # the episodic maxima, in step order
@@ -594,7 +621,7 @@ class ContactExplorer(Bonus):
             if cfg.use_contact:
                 r_c[t] = self._shaped("best_contact", score_c[sl], rows, s[sl])
             if cfg.use_energy:
-                r_e[t] = self._shaped("best_energy", phi[sl] / f, rows, s[sl])
+                r_e[t] = self._shaped("best_energy", score_e[sl], rows, s[sl])
             self.reset_episodes(dones[t])
         if cfg.use_contact:
             terms["contact_score"] = score_c.sum(1)
@@ -616,12 +643,17 @@ class ContactExplorer(Bonus):
         """(N,) progress reward [S - S_max]_+ of per-finger scores (N, F) (each already / F),
         updating the maxima in buffer `best`: one per episode (paper: S = sum over fingers)
         or one per (copy, cluster, finger) (`max_scope="cluster_finger"`, authors' code)."""
-        if self.cfg.max_scope == "cluster_finger":
+        if self.cfg.max_scope != "episode":
             gain, getattr(self, best)[rows, s] = progress(score_f, getattr(self, best)[rows, s])
             return gain.sum(1)
         gain, new = progress(score_f.sum(1), getattr(self, best))
         setattr(self, best, new)
         return gain
+
+    def _finger_sums(self, per_keypoint: torch.Tensor) -> torch.Tensor:
+        """(R, F) sums over each finger's keypoints of (R, L) values."""
+        out = torch.zeros(per_keypoint.shape[0], self.num_fingers)
+        return out.index_add_(1, self.finger_of, per_keypoint)
 
     def reset_episodes(self, done: torch.Tensor) -> None:
         """Restart the episodic maxima of the copies in `done` (N,) bool."""

@@ -139,6 +139,24 @@ def test_energy_progress_pays_only_when_the_hand_gets_closer():
     assert rewards[0] > 0 and rewards[1] > 0 and rewards[2] == 0 and rewards[3] > 0
 
 
+def test_per_keypoint_maxima_pay_a_second_keypoint_reaching_where_the_first_was():
+    """Paper scope: a finger's energy is its nearest keypoint's, with one maximum per episode,
+    so its second keypoint arriving where the first already was pays nothing; per keypoint
+    (`cluster_keypoint`, the authors' code) that keypoint has its own maximum and is paid."""
+    rewards = {}
+    for scope in ("episode", "cluster_keypoint"):
+        ce = explorer(use_contact=False, max_scope=scope)
+        got = []
+        for near in (0, 1):  # keypoint 0, then keypoint 1 (both finger 0) over the object
+            kp = FAR.expand(2, 4, 3).clone()
+            kp[:, near] = torch.tensor([0.0, 0, 0.02])
+            r, terms = ce.compute(explore(kp, torch.zeros(2, 4)), NOT_DONE)
+            got.append(r[0].item())
+        rewards[scope] = got
+    assert rewards["episode"][0] > 0 and rewards["episode"][1] == 0
+    assert rewards["cluster_keypoint"][0] > 0 and rewards["cluster_keypoint"][1] > 0
+
+
 def energy_of(ce, kp0, normal0=None, obstacles=None):
     kp = FAR.expand(1, 4, 3).clone()
     kp[0, 0] = kp0
@@ -331,6 +349,8 @@ def _random_steps(t_len: int = 7, n: int = 2, seed: int = 0):
     [
         {},
         {"max_scope": "cluster_finger"},
+        {"max_scope": "cluster_keypoint"},
+        {"max_scope": "cluster_keypoint", "occlusion": "point"},
         {"state_conditioned": False},
         {"occlusion": "point"},
         {"use_energy": False},
