@@ -42,13 +42,14 @@ class ContactExplorerConfig:
     # the paper's value in 28-40% of the finger-steps with energy), per surface point (the
     # paper's: within 0.1% of it, at 3-4x the cost) or off (`benchmarks/occlusion_modes.py`).
     occlusion: Literal["region", "point", "off"] = "region"
-    # Terms skip the ray test when below this fraction of their finger's energy (0: none). The
-    # error is not bounded relative to the result: with the large terms blocked, the skipped
-    # ones are all that is left (1e-4 put 4-7% of retrieval's finger-steps more than 1% off).
-    occlusion_skip: float = 0.0
-    # ... or below this absolute weight (direction x kernel, at most 1 per point): a finger's
-    # Phi moves by at most M times it (1e-4 for 1024 points); on retrieval within 0.1% of the
-    # paper's value on every finger-step with energy.
+    # Region mode: region terms below this fraction of their finger's energy skip the test.
+    # (Point mode does not use it: there the error is not bounded relative to the result, as
+    # with the large terms blocked the skipped ones are all that is left; 1e-4 put 4-7% of
+    # retrieval's finger-steps more than 1% off.)
+    occlusion_skip: float = 1e-4
+    # Point mode: terms below this absolute weight (direction x kernel, at most 1 per point)
+    # skip the test, so a finger's Phi moves by at most M times it (1e-4 for 1024 points); on
+    # retrieval within 0.1% of the paper's value on every finger-step with energy.
     occlusion_floor: float = 1e-7
     # Progress shaping's running maximum. Paper: one per episode; `cluster_finger`: one per
     # (copy, state cluster, finger); `cluster_keypoint` (authors' code): the energy at every
@@ -385,20 +386,21 @@ class ContactExplorer(Bonus):
         """w (N, F, Q) with the terms whose segment keypoint[n, f] -> ends[n, q] crosses an
         obstacle box set to zero.
 
-        Only terms above `occlusion_skip` of their finger's total and above `occlusion_floor`
-        are ray-tested: the others change Phi_f by less than Q times that fraction (or floor)
-        whether blocked or not, and skipping them is most of the saving (a hand far from most
-        regions, or from the whole object). With `groups` ((N, K, 8, 3)
-        or (1, K, 8, 3): corners of a box around the ends of each surface region), a region is
+        Only terms above `occlusion_skip` of their finger's total (region mode, `groups`
+        None) or above `occlusion_floor` (point mode) are ray-tested: the others change Phi_f
+        by less than Q times that fraction (or floor) whether blocked or not. With `groups`
+        ((N, K, 8, 3) or (1, K, 8, 3): corners of a box around the ends of each surface
+        region), a region is
         cleared against a box at once when the keypoint and all its corners lie beyond one face
         plane of the box (plane included): no segment between them enters the box, so this
         changes nothing. On retrieval that leaves about one (term, box) pair in ten: a hand
         above the object is outside every wall's inner plane, and of the floor only the regions
         on the object's bottom face remain.
         """
-        live = (w > self.cfg.occlusion_skip * w.sum(-1, keepdim=True)) & (
-            w > self.cfg.occlusion_floor
-        )
+        if groups is None:  # region mode
+            live = w > self.cfg.occlusion_skip * w.sum(-1, keepdim=True)
+        else:
+            live = w > self.cfg.occlusion_floor
         ni, fi, qi = torch.nonzero(live, as_tuple=True)
         if len(ni) == 0:
             return w

@@ -150,7 +150,7 @@ def test_per_keypoint_maxima_pay_a_second_keypoint_reaching_where_the_first_was(
         for near in (0, 1):  # keypoint 0, then keypoint 1 (both finger 0) over the object
             kp = FAR.expand(2, 4, 3).clone()
             kp[:, near] = torch.tensor([0.0, 0, 0.02])
-            r, terms = ce.compute(explore(kp, torch.zeros(2, 4)), NOT_DONE)
+            r, _ = ce.compute(explore(kp, torch.zeros(2, 4)), NOT_DONE)
             got.append(r[0].item())
         rewards[scope] = got
     assert rewards["episode"][0] > 0 and rewards["episode"][1] == 0
