@@ -143,6 +143,13 @@ def main() -> None:
             f"{s['wait_p99_ms']:.1f}, loop work {s['tick_to_send_p50_ms']:.1f} / "
             f"{s['tick_to_send_p99_ms']:.1f} ms | overruns {s['overruns']} | holds {s['holds']}"
         )
+        if s.get("observe_p50_ms") is not None:
+            print(
+                f"  {'':12s} loop work p50 / p99: observation (poll, fused cloud, history) "
+                f"{s['observe_p50_ms']:.1f} / {s['observe_p99_ms']:.1f}, student "
+                f"{s['decide_p50_ms']:.1f} / {s['decide_p99_ms']:.1f}, send (controller, "
+                f"safety) {s['send_p50_ms']:.1f} / {s['send_p99_ms']:.1f} ms"
+            )
     print("  targets: " + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in met.items()))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

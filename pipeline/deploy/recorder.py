@@ -424,6 +424,17 @@ def timing_stats(records: Sequence[TickRecord], rate_hz: float) -> dict[str, Any
             camera_delay.append(received - stamp)
             wait.append(r.start - received)
     camera_delay, wait = _ms(camera_delay), _ms(wait)
+    # The loop's work in its phases, for ticks that built an observation before acting:
+    # tick -> observation (poll, fused cloud, history), -> decision (the student), -> send
+    # (training controller, safety layer, the robot's command).
+    closed = [
+        r
+        for r in sent
+        if r.observed is not None and r.decided is not None and r.observed <= r.decided
+    ]
+    observe = _ms([r.observed - r.start for r in closed])  # type: ignore[operator]
+    decide = _ms([r.decided - r.observed for r in closed])  # type: ignore[operator]
+    send = _ms([r.sent - r.decided for r in closed])  # type: ignore[operator]
     holds = [r for r in records if r.held]
     reasons = Counter((r.hold_reason or "").split(":")[0] for r in holds)
     limited = Counter(k for r in records for k in r.limited)
@@ -454,6 +465,12 @@ def timing_stats(records: Sequence[TickRecord], rate_hz: float) -> dict[str, Any
         "tick_to_send_p50_ms": _pct(compute, 50),
         "tick_to_send_p99_ms": _pct(compute, 99),
         "tick_to_send_max_ms": float(compute.max()) if len(compute) else None,
+        "observe_p50_ms": _pct(observe, 50),
+        "observe_p99_ms": _pct(observe, 99),
+        "decide_p50_ms": _pct(decide, 50),
+        "decide_p99_ms": _pct(decide, 99),
+        "send_p50_ms": _pct(send, 50),
+        "send_p99_ms": _pct(send, 99),
         "overruns": sum(r.overrun for r in records),
         "skipped_ticks": int(sum(r.skipped for r in records)),
         "holds": len(holds),
@@ -469,11 +486,18 @@ def format_timing(stats: dict[str, Any]) -> str:
         v = stats.get(key)
         return "-" if v is None else f"{v:.{digits}f}"
 
+    split = ""
+    if stats.get("observe_p50_ms") is not None:
+        split = (
+            f": observation p50 {f('observe_p50_ms')} / p99 {f('observe_p99_ms')}, student "
+            f"{f('decide_p50_ms')} / {f('decide_p99_ms')}, send {f('send_p50_ms')} / "
+            f"{f('send_p99_ms')}"
+        )
     return (
         f"period {f('period_mean_ms', 2)} ms mean, p99 dev {f('period_p99_dev_ms', 2)} ms; "
         f"sensor-to-action p50 {f('latency_p50_ms')} / p99 {f('latency_p99_ms')} ms "
         f"= camera delay p50 {f('camera_delay_p50_ms')} + wait {f('wait_p50_ms')} + loop work "
-        f"{f('tick_to_send_p50_ms')} (loop work p99 {f('tick_to_send_p99_ms')} ms); "
+        f"{f('tick_to_send_p50_ms')} (loop work p99 {f('tick_to_send_p99_ms')} ms{split}); "
         f"overruns {stats['overruns']}, holds {stats['holds']}"
     )
 

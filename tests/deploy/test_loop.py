@@ -456,6 +456,8 @@ def test_timing_splits_latency_into_camera_delay_wait_and_loop_work():
         # is the one the latency and its split follow.
         rec.frame_stamps = {"a": t - 0.030, "b": t - 0.050}
         rec.frame_received = {"a": t - 0.010, "b": t - 0.040}
+        rec.observed = rec.start + 0.0025  # the loop's work: cloud 2.5, student 1, send 0.5 ms
+        rec.decided = rec.observed + 0.001
         rec.sent = rec.start + 0.004
         records.append(rec)
     s = timing_stats(records, 10.0)
@@ -464,5 +466,9 @@ def test_timing_splits_latency_into_camera_delay_wait_and_loop_work():
     assert s["tick_to_send_p50_ms"] == pytest.approx(4.0)
     parts = s["camera_delay_p50_ms"] + s["wait_p50_ms"] + s["tick_to_send_p50_ms"]
     assert parts == pytest.approx(s["latency_p50_ms"])  # the three parts add up to it
+    assert (s["observe_p50_ms"], s["decide_p50_ms"], s["send_p50_ms"]) == pytest.approx(
+        (2.5, 1.0, 0.5)
+    )
     line = format_timing(s)
     assert "camera delay p50 20.0 + wait 11.0 + loop work 4.0" in line
+    assert "observation p50 2.5 / p99 2.5, student 1.0 / 1.0, send 0.5 / 0.5" in line
