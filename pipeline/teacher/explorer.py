@@ -390,12 +390,11 @@ class ContactExplorer(Bonus):
         None) or above `occlusion_floor` (point mode) are ray-tested: the others change Phi_f
         by less than Q times that fraction (or floor) whether blocked or not. With `groups`
         ((N, K, 8, 3) or (1, K, 8, 3): corners of a box around the ends of each surface
-        region), a region is
-        cleared against a box at once when the keypoint and all its corners lie beyond one face
-        plane of the box (plane included): no segment between them enters the box, so this
-        changes nothing. On retrieval that leaves about one (term, box) pair in ten: a hand
-        above the object is outside every wall's inner plane, and of the floor only the regions
-        on the object's bottom face remain.
+        region), a region is cleared against a box at once when the keypoint and all its
+        corners lie beyond one face plane of the box (plane included): no segment between them
+        enters the box, so this changes nothing. On retrieval that leaves about one (term, box)
+        pair in ten: a hand above the object is outside every wall's inner plane, and of the
+        floor only the regions on the object's bottom face remain.
         """
         if groups is None:  # region mode
             live = w > self.cfg.occlusion_skip * w.sum(-1, keepdim=True)
