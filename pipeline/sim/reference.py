@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 import torch
 
-from pipeline.sim.batch import BatchedSim
+from pipeline.sim.batch import _HEALTH_WARNINGS, BatchedSim
 
 EXPLORE_READS = (
     "keypoints",
@@ -170,7 +170,7 @@ def replay_spin(spec: str, fixture: dict[str, np.ndarray]) -> tuple[float, bool]
         for _ in range(task.cfg.substeps):
             mujoco.mj_step(m, d)
             spin = max(spin, float(np.linalg.norm(d.qvel[dof + 3 : dof + 6])))
-            flagged |= any(d.warning[w].number for w in range(3))  # bad qpos, qvel, qacc
+            flagged |= any(d.warning[w].number for w in _HEALTH_WARNINGS)
             if flagged or not np.isfinite(spin):
                 return float("inf"), True
     return spin, flagged
