@@ -6,7 +6,8 @@ and the control tick runs in the caller's thread. Each tick, in order:
 
 1. wait for the tick's absolute deadline t_k = t_0 + k / rate (sleep, then a short spin);
 2. take from each sensor the newest sample stamped at or before t_k; a sensor with none, or
-   one older than `max_sensor_age_s`, makes the tick hold the robot and report it;
+   one older than `max_sensor_age_s`, makes the tick hold the robot and report it (an
+   open-loop replay, blind by design, holds for stale joint readings only);
 3. build the observation with the perception code of training (mask provider, fused point
    cloud, two-step history);
 4. ask the action source (the student, or a recorded episode) for the action;
@@ -654,9 +655,13 @@ class ControlLoop:
         rec.joint_stamp = None if joint is None else joint.timestamp
         rec.frame_stamps = {n: None if s is None else s.timestamp for n, s in frames.items()}
         rec.frame_received = {n: None if s is None else s.received for n, s in frames.items()}
+        # An open-loop source (replay) acts blind: only its joint readings can make it hold.
+        watched = [("joints", joint)]
+        if self.source.needs_observation:
+            watched += frames.items()
         stale = [
             f"{name} ({'no sample' if s is None else f'{tick.deadline - s.timestamp:.3f} s old'})"
-            for name, s in [("joints", joint), *frames.items()]
+            for name, s in watched
             if s is None or tick.deadline - s.timestamp > cfg.max_sensor_age_s
         ]
         used = [s.value for s in frames.values() if s is not None]

@@ -19,8 +19,8 @@ Clock: every timestamp in this package is `time.monotonic()` seconds.
 
 from __future__ import annotations
 
+import collections
 import contextlib
-import heapq
 import math
 import threading
 import time
@@ -698,6 +698,7 @@ class SimRigCamera(Camera):
         self._latest: Frame | None = None
         self.frames_captured = 0
         self.frames_delivered = 0
+        self.frames_skipped = 0  # grid slots not captured because the thread was late
 
     @property
     def calibration(self) -> CameraCalibration:
@@ -727,7 +728,8 @@ class SimRigCamera(Camera):
         period = 1.0 / t.rate_hz
         start = time.monotonic()
         k = 0
-        pending: list[tuple[float, int, Frame]] = []  # (delivery time, seq, frame)
+        pending: collections.deque[tuple[float, Frame]] = collections.deque()  # (due, frame)
+        last_due = -math.inf
         stop = self.rig._stop
         while not stop.is_set():
             next_capture = start + self.phase + k * period
@@ -736,11 +738,19 @@ class SimRigCamera(Camera):
                 break
             now = time.monotonic()
             while pending and pending[0][0] <= now:
-                self._latest = heapq.heappop(pending)[2]
+                self._latest = pending.popleft()[1]
                 self.frames_delivered += 1
             if now >= next_capture:
                 frame = self.capture()
-                due = frame.timestamp + self.rng.uniform(t.delay_min_s, t.delay_max_s)
-                heapq.heappush(pending, (due, k, frame))
-                # A late thread skips the captures it missed instead of bunching them.
-                k = max(k + 1, math.floor((time.monotonic() - start - self.phase) / period) + 1)
+                # Frames arrive in capture order (one USB stream): none overtakes another.
+                last_due = max(
+                    last_due, frame.timestamp + self.rng.uniform(t.delay_min_s, t.delay_max_s)
+                )
+                pending.append((last_due, frame))
+                # A late thread skips the captures it missed instead of bunching them: the next
+                # capture is the first grid slot after this one ended and at least half a
+                # period after it began.
+                after = max(time.monotonic(), now + 0.5 * period) - start - self.phase
+                j = max(k + 1, math.floor(after / period) + 1)
+                self.frames_skipped += j - k - 1
+                k = j

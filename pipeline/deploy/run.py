@@ -55,7 +55,7 @@ class DeployConfig:
     replay: Path | None = None  # a LeRobot dataset: send its episode's actions, not the student's
     episode: int = 0  # which episode of --replay
     duration_s: float | None = None  # s to run; default: one episode of the task
-    max_steps: int | None = None  # ticks to run; default: the task's episode length
+    max_steps: int | None = None  # ticks to run; default: an episode (twice a replay's length)
     max_sensor_age_s: float = 0.15  # an older newest sample makes the loop hold the robot
     stop_on_success: bool = True  # end when the simulated task reports success
     out: Path | None = None  # default: data/deploy/<timestamp>
@@ -190,7 +190,9 @@ def _deploy(
     episode_ticks = len(episode) if episode is not None else task.cfg.episode_steps
     max_steps = cfg.max_steps
     if max_steps is None and cfg.duration_s is None:
-        max_steps = episode_ticks
+        # A replay ends itself after its last action; held ticks (stale joint readings) do not
+        # consume actions, so its cap leaves room for them.
+        max_steps = episode_ticks if episode is None else 2 * episode_ticks
     loop_cfg = LoopConfig(
         rate_hz=task.cfg.control_hz,
         max_sensor_age_s=cfg.max_sensor_age_s,

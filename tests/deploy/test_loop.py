@@ -298,9 +298,13 @@ def make_loop(cameras, source, robot=None, sink=None, **cfg) -> ControlLoop:
 def test_a_stale_camera_makes_the_loop_hold_and_report_it():
     cams = [FakeCamera("left"), FakeCamera("right")]
     robot, sink = FakeRobot(), ListSink()
-    threading.Timer(0.4, cams[1].freeze).start()  # the right camera stalls ...
-    threading.Timer(1.0, lambda: setattr(cams[1], "frozen", None)).start()  # ... and recovers
-    res = make_loop(cams, ZeroSource(), robot, sink, max_steps=28).run()
+
+    def stall(step: int) -> None:  # timed from the ticks: a loaded machine warms up slowly
+        if step == 4:
+            cams[1].freeze()  # the right camera stalls for 0.6 s ...
+            threading.Timer(0.6, lambda: setattr(cams[1], "frozen", None)).start()  # ... recovers
+
+    res = make_loop(cams, ZeroSource(stall), robot, sink, max_steps=28).run()
     held = [r for r in res.records if r.held]
     assert held, "a camera silent for 0.6 s must trigger holds"
     assert all("right" in r.hold_reason and "left" not in r.hold_reason for r in held)

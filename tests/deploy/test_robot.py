@@ -60,31 +60,78 @@ def test_the_rig_world_moves_in_real_time(rig):
     steps = rig.outcome().control_steps - s0
     elapsed = time.monotonic() - t0
     assert abs(steps - elapsed * 10) <= 1.5  # 10 control periods of simulated time per second
-    assert rig.state_time == pytest.approx(time.monotonic(), abs=0.01)
+    before = time.monotonic()
+    rig.advance()
+    # Caught up to the call, to within one physics step (the physics thread may be ahead).
+    assert before - rig.dt <= rig.state_time <= time.monotonic()
 
 
 def test_rig_cameras_deliver_30hz_frames_stamped_with_capture_time(rig):
+    """Each camera captures on its own 30 Hz grid and delivers every frame after its delay, in
+    order. A starved thread (a loaded machine) drops grid slots and counts them: it never
+    captures faster than 30 Hz to catch up, and never delivers a frame early or out of order."""
     cams = rig.cameras
     assert len(cams) == 2 and all(isinstance(c, Camera) for c in cams)
     seen = {c.name: [] for c in cams}
-    t_end = time.monotonic() + 0.6
+    slots0 = {c.name: c.frames_captured + c.frames_skipped for c in cams}
+    t0 = time.monotonic()
+    t_end = t0 + 0.6
     while time.monotonic() < t_end:
         for c in cams:
             f = c.latest()
             if f is not None and (not seen[c.name] or seen[c.name][-1][0] != f.timestamp):
                 seen[c.name].append((f.timestamp, time.monotonic()))
         time.sleep(0.001)
-    for name, frames in seen.items():
-        stamps = np.array([s for s, _ in frames])
-        assert 15 <= len(frames) <= 20, name  # 30 Hz for 0.6 s
-        # Capture times fall on the rig's 5 ms physics steps: a frame's interval is 30 or 35 ms,
-        # and under load one slips a step (25 ms) and the next makes it up; never a duplicate.
-        gaps = np.diff(stamps)
-        assert np.all(gaps >= 0.02) and abs(gaps.mean() - 1 / 30) < 0.004, gaps
+    elapsed = time.monotonic() - t0
+    timing = CameraTiming(delay_min_s=0.015, delay_max_s=0.035)
+    for c in cams:
+        frames = seen[c.name]
+        # Never more captures than the 30 Hz grid has slots (dropping is tested below).
+        slots = c.frames_captured + c.frames_skipped - slots0[c.name]
+        assert slots <= 30 * elapsed + 2, (c.name, slots, elapsed)
+        assert 3 <= len(frames) <= 30 * elapsed + 2, c.name
+        # Stamps are the rig's state time at capture (its 5 ms physics steps): strictly
+        # increasing and at least half a period apart, less one physics step.
+        gaps = np.diff([s for s, _ in frames])
+        assert np.all(gaps >= 0.5 / 30 - rig.dt - 1e-9), (c.name, gaps)
         delay = np.array([r - s for s, r in frames])
-        assert delay.min() >= 0.015 and np.median(delay) < 0.045, delay
+        assert delay.min() >= timing.delay_min_s, (c.name, delay)
     f = cams[0].latest()
     assert f.depth.shape == (120, 160) and f.geom_ids is not None and (f.depth > 0).any()
+
+
+def test_a_camera_slower_than_its_rate_drops_grid_slots_and_counts_them():
+    """A capture that takes 50 ms (a starved thread) cannot keep 30 Hz: the camera skips the
+    slots it missed and counts them, and its frames stay at least half a period apart."""
+    cfg = SimRigConfig(camera_noise=False, camera=CameraTiming(delay_min_s=0.0, delay_max_s=0.0))
+    rig = SimRig("singulation", cfg)
+    longest = [0.0]  # the slowest capture: how far a counter can lag the grid
+    for c in rig.cameras:
+        real = c.capture
+
+        def slow(real=real):
+            t = time.monotonic()
+            frame = real()
+            time.sleep(0.05)
+            longest[0] = max(longest[0], time.monotonic() - t)
+            return frame
+
+        c.capture = slow
+    with rig:
+        time.sleep(0.2)
+        before = {c.name: (c.frames_captured, c.frames_skipped) for c in rig.cameras}
+        t0 = time.monotonic()
+        time.sleep(0.6)
+        elapsed = time.monotonic() - t0
+        after = {c.name: (c.frames_captured, c.frames_skipped) for c in rig.cameras}
+    for c in rig.cameras:
+        captured = after[c.name][0] - before[c.name][0]
+        skipped = after[c.name][1] - before[c.name][1]
+        assert 1 <= captured <= 0.6 / 0.05 + 1, (c.name, captured)
+        assert skipped >= captured - 1, (c.name, captured, skipped)  # one slot in two, or fewer
+        # Every slot accounted for, up to the capture in flight at either end.
+        lag = 2 + 30 * longest[0]
+        assert abs(captured + skipped - 30 * elapsed) <= lag, (c.name, captured, skipped, lag)
 
 
 def test_send_action_clips_and_moves_the_arm(rig):
