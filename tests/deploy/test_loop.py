@@ -318,6 +318,49 @@ def test_a_stale_camera_makes_the_loop_hold_and_report_it():
     assert sink.closed and len(sink.records) == len(res.records)
 
 
+class BlindSource(ActionSource):
+    """Open loop, as a replay: acts without the observation."""
+
+    name = "blind"
+    needs_observation = False
+
+    def __init__(self, on_step=None):
+        self.on_step = on_step
+
+    def act(self, step, points, proprio):
+        if self.on_step is not None:
+            self.on_step(step)
+        return np.zeros(22)
+
+
+class StaleJointsRobot(FakeRobot):
+    """Joint readings stamped `lag` seconds in the past while `lag` is set."""
+
+    lag = 0.0
+
+    def joint_state(self) -> JointState:
+        return JointState(np.zeros(23), time.monotonic() - self.lag)
+
+
+def test_an_open_loop_source_holds_for_stale_joints_but_not_for_a_stale_camera():
+    cams = [FakeCamera("left"), FakeCamera("right")]
+    robot = StaleJointsRobot()
+
+    def stall(step: int) -> None:
+        if step == 3:
+            cams[1].freeze()  # a camera stalls for good: a replay does not look at it
+        if step == 8:
+            robot.lag = 1.0  # the joints go stale for 0.5 s: that holds a replay too
+            threading.Timer(0.5, lambda: setattr(robot, "lag", 0.0)).start()
+
+    res = make_loop(cams, BlindSource(stall), robot, ListSink(), max_steps=30).run()
+    held = [r for r in res.records if r.held]
+    assert held and all(r.hold_reason.startswith("stale sensor: joints") for r in held)
+    assert all("right" not in r.hold_reason for r in held)
+    assert res.records[-1].sent is not None  # acting again, the camera still frozen
+    assert res.records[-1].frame_stamps["right"] == cams[1].frozen.timestamp
+
+
 def test_a_sensor_that_never_delivers_fails_the_warm_up_clearly():
     cam = FakeCamera()
     cam.silent = True
