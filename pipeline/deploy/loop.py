@@ -305,19 +305,52 @@ class ActionSource(ABC):
 
 
 class PolicySource(ActionSource):
-    """The student policy (actions in [-1, 1])."""
+    """The student policy (actions in [-1, 1]).
+
+    A frame's PointNet features are computed once: the history of the next tick holds the
+    same frame again, and its features are taken from the previous tick (matched by the
+    frame's values, so a repeated or replaced frame is never mixed up). This halves the
+    inference time at a two-frame history. An ONNX student has no separate encoder and runs
+    the whole graph each tick.
+    """
 
     name = "student"
 
     def __init__(self, student: Student):
         self.student = student.eval()
+        self.cached = hasattr(student, "encode")
+        self._frames: list[tuple[torch.Tensor, torch.Tensor]] = []  # (cloud, features)
+
+    def reset(self) -> None:
+        self._frames = []
 
     def act(
         self, step: int, points: torch.Tensor | None, proprio: torch.Tensor | None
     ) -> np.ndarray:
         if points is None or proprio is None:
             raise ValueError("the student needs the point cloud and proprio history")
-        return self.student.act(points, proprio).numpy().astype(np.float64)
+        if not self.cached:
+            return self.student.act(points, proprio).numpy().astype(np.float64)
+        self.student.check_shapes(points, proprio)
+        found = [self._cached(p) for p in points]
+        todo: list[int] = []  # distinct frames not seen before (an episode's first fills all)
+        for h, f in enumerate(found):
+            if f is None and not any(torch.equal(points[j], points[h]) for j in todo):
+                todo.append(h)
+        if todo:
+            with torch.no_grad():
+                new = self.student.encode(points[todo])
+            self._frames = [*self._frames, *zip(points[todo], new, strict=True)]
+            found = [self._cached(p) for p in points]
+        self._frames = [(p, f) for p, f in zip(points, found, strict=True)]
+        features = torch.stack(found)  # type: ignore[arg-type]
+        return self.student.act_from_features(features, proprio).numpy().astype(np.float64)
+
+    def _cached(self, cloud: torch.Tensor) -> torch.Tensor | None:
+        for seen, features in self._frames:
+            if seen is cloud or torch.equal(seen, cloud):
+                return features
+        return None
 
 
 # ----- the loop -------------------------------------------------------------------------------

@@ -92,10 +92,18 @@ class Student(nn.Module):
     def forward(self, points: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
         """points (B, H, P, 4) and proprio (B, H, J), raw -> (B, A) normalised actions."""
         self.check_shapes(points, proprio)
+        return self.decide(self.encode(points), proprio)
+
+    def encode(self, points: torch.Tensor) -> torch.Tensor:
+        """Raw clouds (..., P, 4) -> their PointNet features (..., D); one per frame, so a
+        frame's features can be kept for the next step's history."""
         xyz = (points[..., :3] - self.xyz_mean) / self.xyz_std
-        feat = self.encoder(torch.cat([xyz, points[..., 3:]], dim=-1))  # (B, H, D)
+        return self.encoder(torch.cat([xyz, points[..., 3:]], dim=-1))
+
+    def decide(self, features: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """Features (B, H, D) and raw proprio (B, H, J) -> (B, A) normalised actions."""
         q = (proprio - self.proprio_mean) / self.proprio_std
-        return self.head(torch.cat([feat, q], dim=-1).flatten(1))
+        return self.head(torch.cat([features, q], dim=-1).flatten(1))
 
     def denormalize(self, a: torch.Tensor) -> torch.Tensor:
         return a * self.action_std + self.action_mean
@@ -108,6 +116,11 @@ class Student(nn.Module):
             points, proprio = points[None], proprio[None]
         out = self.denormalize(self(points, proprio)).clamp(-1.0, 1.0)
         return out[0] if single else out
+
+    @torch.no_grad()
+    def act_from_features(self, features: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """(A,) action in [-1, 1] from one observation's (H, D) features and (H, J) proprio."""
+        return self.denormalize(self.decide(features[None], proprio[None]))[0].clamp(-1.0, 1.0)
 
 
 def save_student(path: Path, model: Student, meta: dict[str, Any]) -> None:

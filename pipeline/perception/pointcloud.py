@@ -8,7 +8,8 @@ The stages, in order (`PointCloudBuilder.build`):
    if more than `max_fps_points` voxels remain, a second pass at a coarser voxel brings them
    near that count (FPS costs O(voxels x num_points); depth noise thickens surfaces and doubles
    the 1 cm voxels of a noisy 640x480 pair to ~12k);
-4. farthest point sampling (Open3D) to `num_points`, for even coverage of what is left.
+4. farthest point sampling to `num_points`, for even coverage of what is left (`fps`: the point
+   set Open3D's `farthest_point_down_sample` selects, from a grid-pruned search 4-6x faster).
 The target mask rides along as a colour channel: a voxel's mask is the mean of its pixels'
 masks, re-thresholded at 0.5 (majority vote). The output is (num_points, 4) float32 x, y, z, m
 with m in {0, 1}, base frame, metres.
@@ -34,13 +35,15 @@ import open3d as o3d
 
 from pipeline.perception.calibration import Intrinsics, RigCalibration, rotate
 from pipeline.perception.cameras import Frame
+from pipeline.perception.fps import farthest_point_indices
 
 # A voxel of 1 cm keeps the book spines (3 cm) and the cube (7 cm) several voxels wide. Measured
 # on the default rig: ~1k voxels in retrieval (a small scene: slight padding at 160x120), 5-6k in
 # singulation, ~12k with depth noise at 640x480 (then capped, below).
 DEFAULT_VOXEL_SIZE = 0.01
 DEFAULT_NUM_POINTS = 1024
-# FPS input cap: 4096 -> 1024 takes ~3.5 ms on one core; 4x the output keeps FPS's even spread.
+# FPS input cap: 4096 -> 1024 takes ~2 ms on one core (fps.py; Open3D 10-12 ms); 4x the output
+# keeps FPS's even spread.
 DEFAULT_MAX_FPS_POINTS = 4096
 
 
@@ -93,11 +96,17 @@ def farthest_point_sample(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(K, 3) float32 farthest-point subset of (P, 3) points (K = min(num_points, P)) and mask.
 
-    Deterministic: starts from the first point.
+    Deterministic: starts from the first point; the rows keep their input order.
     """
+    points, mask = np.asarray(points), np.asarray(mask)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (P, 3), got {points.shape}")
+    if mask.shape != (len(points),):
+        raise ValueError(f"mask must have shape ({len(points)},), got {mask.shape}")
     if len(points) <= num_points:
-        return points.astype(np.float32), np.asarray(mask, dtype=bool)
-    return _from_open3d(_to_open3d(points, mask).farthest_point_down_sample(num_points))
+        return points.astype(np.float32), mask.astype(bool)
+    idx = farthest_point_indices(points, num_points)
+    return points[idx].astype(np.float32), mask[idx].astype(bool)
 
 
 def pad_by_repetition(cloud: np.ndarray, num_points: int) -> np.ndarray:
@@ -216,7 +225,7 @@ class PointCloudBuilder:
             k += n
         num_masked = int(colours[:, 0].sum())
 
-        # Phase: fuse, voxel-downsample, farthest point sampling (Open3D, mask as colour).
+        # Phase: fuse, voxel-downsample (Open3D, mask as colour), farthest point sampling.
         pc = o3d.geometry.PointCloud()
         pc.points = o3d.utility.Vector3dVector(points)
         pc.colors = o3d.utility.Vector3dVector(colours)
@@ -228,9 +237,10 @@ class PointCloudBuilder:
             voxel *= math.sqrt(len(pc.points) / self.max_fps_points)
             pc = pc.voxel_down_sample(voxel)
         num_voxels = len(pc.points)
-        if num_voxels > self.num_points:
-            pc = pc.farthest_point_down_sample(self.num_points)
         xyz, m = _from_open3d(pc)
+        if num_voxels > self.num_points:
+            idx = farthest_point_indices(np.asarray(pc.points), self.num_points)
+            xyz, m = xyz[idx], m[idx]
         cloud = np.empty((len(xyz), 4), dtype=np.float32)
         cloud[:, :3] = xyz
         cloud[:, 3] = m
