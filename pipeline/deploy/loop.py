@@ -332,25 +332,18 @@ class PolicySource(ActionSource):
         if not self.cached:
             return self.student.act(points, proprio).numpy().astype(np.float64)
         self.student.check_shapes(points, proprio)
-        found = [self._cached(p) for p in points]
-        todo: list[int] = []  # distinct frames not seen before (an episode's first fills all)
-        for h, f in enumerate(found):
-            if f is None and not any(torch.equal(points[j], points[h]) for j in todo):
-                todo.append(h)
-        if todo:
-            with torch.no_grad():
-                new = self.student.encode(points[todo])
-            self._frames = [*self._frames, *zip(points[todo], new, strict=True)]
-            found = [self._cached(p) for p in points]
-        self._frames = [(p, f) for p, f in zip(points, found, strict=True)]
-        features = torch.stack(found)  # type: ignore[arg-type]
-        return self.student.act_from_features(features, proprio).numpy().astype(np.float64)
-
-    def _cached(self, cloud: torch.Tensor) -> torch.Tensor | None:
-        for seen, features in self._frames:
-            if seen is cloud or torch.equal(seen, cloud):
-                return features
-        return None
+        known = list(self._frames)  # the previous tick's frames, then this tick's new ones
+        features = []
+        for cloud in points:
+            f = next((f for seen, f in known if seen is cloud or torch.equal(seen, cloud)), None)
+            if f is None:  # a new frame (an episode's first fills every slot: encoded once)
+                with torch.no_grad():
+                    f = self.student.encode(cloud[None])[0]
+                known.append((cloud, f))
+            features.append(f)
+        self._frames = list(zip(points, features, strict=True))
+        action = self.student.act_from_features(torch.stack(features), proprio)
+        return action.numpy().astype(np.float64)
 
 
 # ----- the loop -------------------------------------------------------------------------------
