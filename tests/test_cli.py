@@ -35,7 +35,7 @@ def test_console_script_reports_user_errors_in_one_line(tmp_path):
     assert res.returncode == 2
     assert res.stderr.strip() == (
         "pipeline: error: unknown task 'nope'; registered tasks: box_push, grasping, "
-        "retrieval, singulation, tiled_retrieval"
+        "inhand, retrieval, singulation, tiled_retrieval"
     )
 
 

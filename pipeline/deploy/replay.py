@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from pipeline.deploy.loop import ActionSource
-from pipeline.deploy.robot import ACTION_DIM, SimRig
+from pipeline.deploy.robot import ACTION_DIM, HAND_ONLY_ACTION_DIM, SimRig
 from pipeline.sim.tasks import Task
 
 
@@ -33,7 +33,7 @@ from pipeline.sim.tasks import Task
 class RecordedEpisode:
     """One episode's actions and simulator states, frame k = (state before action k, action k)."""
 
-    actions: np.ndarray  # (T, 22) in [-1, 1]
+    actions: np.ndarray  # (T, A) in [-1, 1]: A = 22, or 16 for a hand-only task
     qpos: np.ndarray  # (T, nq) MuJoCo positions
     qvel: np.ndarray  # (T, nv) MuJoCo velocities
     privileged: np.ndarray | None = None  # (T, P) teacher observation, for goal and clutter
@@ -45,8 +45,14 @@ class RecordedEpisode:
         T = len(self.actions)
         if T < 2:
             raise ValueError(f"an episode to replay needs at least 2 frames, got {T}")
-        if self.actions.shape != (T, ACTION_DIM):
-            raise ValueError(f"actions must be (T, {ACTION_DIM}), got {self.actions.shape}")
+        if self.actions.ndim != 2 or self.actions.shape[1] not in (
+            ACTION_DIM,
+            HAND_ONLY_ACTION_DIM,
+        ):
+            raise ValueError(
+                f"actions must be (T, {ACTION_DIM}) or (T, {HAND_ONLY_ACTION_DIM}) (hand-only), "
+                f"got {self.actions.shape}"
+            )
         if self.qpos.ndim != 2 or self.qvel.ndim != 2 or len(self.qpos) != T or len(self.qvel) != T:
             raise ValueError(
                 f"qpos {self.qpos.shape} and qvel {self.qvel.shape} need one row per action ({T})"
@@ -113,8 +119,9 @@ def start_scene(task: Task, model: Any, episode: RecordedEpisode) -> dict[str, n
     if episode.privileged is not None:
         p0 = episode.privileged[0]
         g = privileged_part(task, p0, "goal_pos")
+        q = privileged_part(task, p0, "goal_quat")  # tasks with a goal orientation (in-hand)
         if g is not None:
-            goal = np.array([*g, 1.0, 0.0, 0.0, 0.0])
+            goal = np.array([*g, *(q if q is not None else (1.0, 0.0, 0.0, 0.0))])
         others = privileged_part(task, p0, "non_target_pos")
         # The fixed clutter of the scenes is its mocap bodies, in the order they were added.
         if others is not None and others.size and others.size == 3 * model.nmocap:
@@ -141,6 +148,12 @@ class ReplaySource(ActionSource):
 
 def prepare_rig(rig: SimRig, episode: RecordedEpisode) -> None:
     """Put the rig in the episode's first state, frozen until the first action arrives."""
+    if episode.actions.shape[1] != rig.robot.action_dim:
+        raise ValueError(
+            f"episode {episode.index} of {episode.source or 'its dataset'} has "
+            f"{episode.actions.shape[1]}-d actions; the rig's {rig.task.name!r} robot takes "
+            f"{rig.robot.action_dim}-d ones (a dataset of another task?)"
+        )
     if episode.model_params is not None:
         rig.task.apply_randomized_params(rig.model, episode.model_params)
     scene = start_scene(rig.task, rig.model, episode)

@@ -30,18 +30,20 @@ from typing import Any
 
 import mujoco
 import numpy as np
+import torch
 
 from pipeline.deploy.safety import ARM_DIM, SafetyConfig, SafetyLayer
 from pipeline.perception.calibration import CameraCalibration, RigCalibration, default_rig
 from pipeline.perception.cameras import Camera, DepthNoise, Frame, SimDepthCamera
 from pipeline.sim.batch import BatchedSim
-from pipeline.sim.ik import ArmHandController
+from pipeline.sim.ik import ArmHandController, HandOnlyController
 from pipeline.sim.tasks import DEFAULT_TASK, Task, make_task
-from pipeline.sim.tasks.base import RewardState, reward_terms
+from pipeline.sim.tasks.base import RewardState
 from pipeline.sim.tasks.hand_arm import HandArmTask
 
 JOINT_DIM = 23  # 7 arm + 16 hand joint positions, the student's proprio
-ACTION_DIM = 22  # 6 flange deltas + 16 hand joint deltas
+ACTION_DIM = 22  # 6 flange deltas + 16 hand joint deltas (a hand-only task's: 16 hand deltas)
+HAND_ONLY_ACTION_DIM = HandOnlyController.action_dim
 
 
 # ----- the interface --------------------------------------------------------------------------
@@ -154,7 +156,8 @@ class JointDriver(ABC):
 
 
 class ActionConverter:
-    """22-d actions -> 23 joint targets with the task's own `ArmHandController`.
+    """Task actions -> 23 joint targets with the task's own controller: the 22-d action of the
+    `ArmHandController`, or a hand-only task's 16-d one (`HandOnlyController`: the arm holds).
 
     The controller reads the flange pose, the arm joints and their world anchors and axes (its
     Jacobian); here they come from forward kinematics of the measured joint positions on a
@@ -166,7 +169,10 @@ class ActionConverter:
     def __init__(self, task: HandArmTask):
         self.model = task.model
         self.index = task.robot
-        self.controller: ArmHandController = task.make_controller(task.model, 1)
+        self.controller: ArmHandController | HandOnlyController = task.make_controller(
+            task.model, 1
+        )
+        self.action_dim = int(self.controller.action_dim)
         self.scratch = mujoco.MjData(task.model)
         self.joint_low = np.concatenate([self.index.arm_range[:, 0], self.index.hand_range[:, 0]])
         self.joint_high = np.concatenate([self.index.arm_range[:, 1], self.index.hand_range[:, 1]])
@@ -221,7 +227,7 @@ class ActionConverter:
         c, idx = self.controller, self.index
         c.ctrl[0, idx.arm_act] = targets[:ARM_DIM]
         c.ctrl[0, idx.hand_act] = targets[ARM_DIM:]
-        if arm_changed:
+        if arm_changed and isinstance(c, ArmHandController):
             pos, mat = self.flange_pose(targets[:ARM_DIM])
             c.target_pos[0], c.target_mat[0] = pos, mat
 
@@ -252,6 +258,10 @@ class ArmHandRobot(Robot):
     @property
     def joint_names(self) -> tuple[str, ...]:
         return self._names
+
+    @property
+    def action_dim(self) -> int:
+        return self.converter.action_dim
 
     @property
     def is_connected(self) -> bool:
@@ -289,11 +299,11 @@ class ArmHandRobot(Robot):
         return self.driver.read()
 
     def send_action(self, action: np.ndarray) -> np.ndarray:
-        """Clip the (22,) action to [-1, 1] (NaN -> 0), convert, check, write; returns it."""
+        """Clip the (A,) action to [-1, 1] (NaN -> 0), convert, check, write; returns it."""
         self._require_connected()
         a = np.asarray(action, dtype=np.float64)
-        if a.shape != (ACTION_DIM,):
-            raise ValueError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
+        if a.shape != (self.action_dim,):
+            raise ValueError(f"action must have shape ({self.action_dim},), got {a.shape}")
         a = np.clip(np.nan_to_num(a, nan=0.0, posinf=1.0, neginf=-1.0), -1.0, 1.0)
         with self._lock, self.driver.atomic():
             state = self.driver.read()
@@ -317,7 +327,9 @@ class ArmHandRobot(Robot):
             safe = self.safety(np.concatenate([q[:ARM_DIM], last[ARM_DIM:]]), q)
             self.driver.write(safe.targets)
         self.converter.reset(q, safe.targets)
-        self._last = Command(np.zeros(ACTION_DIM), safe.targets, safe.limited, state, hold=True)
+        self._last = Command(
+            np.zeros(self.action_dim), safe.targets, safe.limited, state, hold=True
+        )
 
     def _require_connected(self) -> None:
         if not self._connected:
@@ -416,9 +428,8 @@ class EpisodeMonitor:
         r, dist = sim._obs["reads"], sim._obs["kp_dist"]
         tip = ((r["kp_force"] > cfg.contact_force) & sim.keypoint_is_tip).any(dim=1)
         gate = task.contact_gate(r, tip)
-        _, success = reward_terms(
-            dist, r["obj_pose"][:, :3], r["goal_pose"][:, :3], gate, self.state, cfg
-        )
+        # The action only enters reward terms (the in-hand action penalty), never success.
+        _, success = task.reward(r, dist, gate, torch.zeros(1, task.action_dim), self.state)
         self.steps += 1
         if bool(success[0]) and self.success_step is None:
             self.success_step = self.steps
@@ -437,10 +448,14 @@ class SimRig:
     ):
         self.cfg = cfg = cfg or SimRigConfig()
         task = make_task(task) if isinstance(task, str) else task
-        if not isinstance(task, HandArmTask) or task.action_dim != ACTION_DIM:
+        if not isinstance(task, HandArmTask) or task.action_dim not in (
+            ACTION_DIM,
+            HAND_ONLY_ACTION_DIM,
+        ):
             raise ValueError(
-                f"the simulated rig needs an xArm + LEAP task with {ACTION_DIM}-d actions; "
-                f"{task.name!r} has {task.action_dim}-d actions"
+                f"the simulated rig needs an xArm + LEAP task with {ACTION_DIM}-d (arm and hand) "
+                f"or {HAND_ONLY_ACTION_DIM}-d (hand-only) actions; {task.name!r} has "
+                f"{task.action_dim}-d actions"
             )
         self.task = task
         self.sim = BatchedSim(

@@ -27,7 +27,7 @@ from pipeline.deploy.loop import (
 )
 from pipeline.deploy.recorder import BagRecorder, format_timing, timing_stats, write_json
 from pipeline.deploy.replay import ReplaySource, load_episode, prepare_rig, replay_report
-from pipeline.deploy.robot import ACTION_DIM, JOINT_DIM, SimRig, SimRigConfig
+from pipeline.deploy.robot import JOINT_DIM, SimRig, SimRigConfig
 from pipeline.deploy.safety import SafetyConfig
 from pipeline.distill.student import ObservationHistory, Student, latest_student, load_student
 from pipeline.interrupt import Interrupted, StopRequests
@@ -140,10 +140,10 @@ def _student_source(cfg: DeployConfig, task: Task) -> tuple[PolicySource, Path, 
             f"{meta['task']} or another --student"
         )
     c = student.cfg
-    if c.proprio_dim != JOINT_DIM or c.action_dim != ACTION_DIM:
+    if c.proprio_dim != JOINT_DIM or c.action_dim != task.action_dim:
         raise CheckpointError(
             f"{path} maps {c.proprio_dim} joints to {c.action_dim} actions; the xArm + LEAP rig "
-            f"needs {JOINT_DIM} -> {ACTION_DIM}"
+            f"on {task.name!r} needs {JOINT_DIM} -> {task.action_dim}"
         )
     return PolicySource(student), path, c.history
 

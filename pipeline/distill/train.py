@@ -214,7 +214,15 @@ def train_student(
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(max(1, cfg.threads))
     plain = load_dataset(root)
-    student_cfg = StudentConfig()
+    # The student's sizes are the task's: its action (22 on the arm-and-hand tasks, 16 on the
+    # hand-only ones) and the robot's joint positions (what the rig reports: 23).
+    from pipeline.sim.tasks import make_task
+
+    spec_task = make_task(task)
+    student_cfg = StudentConfig(
+        proprio_dim=len(spec_task.robot.arm_joints) + len(spec_task.robot.hand_qpos),
+        action_dim=spec_task.action_dim,
+    )
     check_features(plain, student_cfg)
     n_ep = plain.num_episodes
     if n_ep < 2:

@@ -21,7 +21,7 @@ import open3d as o3d
 import torch
 
 from pipeline.sim.tasks import Task, make_task
-from pipeline.sim.tasks.base import RewardState, reward_terms, weighted_reward
+from pipeline.sim.tasks.base import RewardState
 
 _HEALTH_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQPOS,
@@ -430,16 +430,9 @@ class BatchedSim:
         r = self._obs["reads"]
         tip = ((r["kp_force"] > self.cfg.contact_force) & self.keypoint_is_tip).any(dim=1)
         gate = self.task.contact_gate(r, tip)
-        terms, success = reward_terms(
-            self._obs["kp_dist"],
-            r["obj_pose"][:, :3],
-            r["goal_pose"][:, :3],
-            gate,
-            self.reward_state,
-            self.cfg,
-        )
+        terms, success = self.task.reward(r, self._obs["kp_dist"], gate, a, self.reward_state)
         terms["gate"] = gate.float()
-        reward = weighted_reward(terms, self.cfg)
+        reward = self.task.weighted_reward(terms)
         terminated = success | self.task.failed(r)
         truncated = self.steps >= self.cfg.episode_steps
         if n_unstable:

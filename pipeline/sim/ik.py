@@ -243,22 +243,43 @@ class ArmHandController:
 
 
 class HandOnlyController:
-    """Batched: action (N, 16) in [-1, 1] = absolute hand joint targets over their ranges."""
+    """Batched: action (N, 16) in [-1, 1] -> hand joint targets; the arm holds its targets.
+
+    `mode` "absolute": the action maps linearly onto each joint's range; "delta" (the in-hand
+    tasks' teacher action, like the hand part of `ArmHandController`): the targets move by
+    `hand_scale` rad per unit of action per control step, clipped to the joints' ranges.
+    """
 
     action_dim = 16
     sensor_keys = ()
 
-    def __init__(self, model: mujoco.MjModel, index: RobotIndex, n: int):
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        index: RobotIndex,
+        n: int,
+        mode: str = "absolute",
+        hand_scale: float = 0.15,
+    ):
+        if mode not in ("absolute", "delta"):
+            raise ValueError(f"hand-only controller mode must be absolute or delta, got {mode!r}")
         self.index = index
+        self.mode = mode
+        self.hand_scale = hand_scale
         self.ctrl = np.zeros((n, model.nu))
 
     def reset_copy(self, i: int, data: mujoco.MjData) -> None:
-        """Keep the arm's targets as they are after the reset."""
+        """Keep the arm's targets (and, in delta mode, the hand's) as they are after the reset."""
         self.ctrl[i] = data.ctrl
 
     def compute(self, buf: dict, action: np.ndarray) -> np.ndarray:
-        """Map [-1, 1] linearly onto each hand joint's range; the arm holds its targets."""
+        """(N, nu) actuator targets for (N, 16) actions in [-1, 1]; the arm holds its targets."""
         a = clean_action(action)
-        lo, hi = self.index.hand_range[:, 0], self.index.hand_range[:, 1]
-        self.ctrl[:, self.index.hand_act] = lo + (a + 1.0) * 0.5 * (hi - lo)
+        idx = self.index
+        lo, hi = idx.hand_range[:, 0], idx.hand_range[:, 1]
+        if self.mode == "absolute":
+            self.ctrl[:, idx.hand_act] = lo + (a + 1.0) * 0.5 * (hi - lo)
+        else:
+            hand = self.ctrl[:, idx.hand_act] + self.hand_scale * a
+            self.ctrl[:, idx.hand_act] = np.clip(hand, lo, hi)
         return self.ctrl

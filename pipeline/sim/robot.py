@@ -306,11 +306,12 @@ def _add_leap_links(
         friction=[cfg.friction, 0.005, 0.0001],
     )
 
-    def add_boxes(body, boxes, rgba) -> None:
-        for box in boxes:
+    def add_boxes(body, boxes, rgba, name: str = "") -> None:
+        for k, box in enumerate(boxes):
             half, pos = box[0], box[1]
             quat = box[2] if len(box) > 2 else (1.0, 0.0, 0.0, 0.0)
             body.add_geom(
+                name=f"{name}{k}" if name else "",
                 type=mujoco.mjtGeom.mjGEOM_BOX,
                 size=list(half),
                 pos=mir.p(pos),
@@ -325,7 +326,8 @@ def _add_leap_links(
     mass, com, inertia, iquat = LEAP_PALM_INERTIAL
     _set_inertial(palm, mass, mir.p(com), inertia, mir.q(iquat))
     palm.gravcomp = 1.0  # the arm controller carries the hand (told its payload on the real arm)
-    add_boxes(palm, leap_boxes(None, "palm"), [0.2, 0.2, 0.22, 1])
+    # Named: tasks read the object's contact with the palm (in-hand's gate).
+    add_boxes(palm, leap_boxes(None, "palm"), [0.2, 0.2, 0.22, 1], name=f"{prefix}palm_box")
     # The middle of the palmar face, for users and pictures.
     palm.add_site(name=f"{prefix}palm_center", pos=mir.p((-0.05, -0.0224, -0.035)), size=[0.005])
     names.link_bodies.append(palm.name)

@@ -163,7 +163,7 @@ def evaluate(model, task: str, num_envs: int, seed: int, threads: int) -> dict[s
 
 def _per_iteration_tally() -> dict:
     """The rollout tallies reset after every iteration's log line."""
-    return {"bonus": 0.0, "contact": 0.0, "terms": {}, "steps": 0, "unstable": 0}
+    return {"bonus": 0.0, "contact": 0.0, "terms": {}, "task_terms": {}, "steps": 0, "unstable": 0}
 
 
 class _Log:
@@ -221,6 +221,15 @@ def plot_curves(records: list[dict], path: Path, title: str) -> None:
     ret = [r for r in records if r.get("episode_return") is not None]
     ax.plot([r["step"] for r in ret], [r["episode_return"] for r in ret])
     ax.set(xlabel="environment steps", ylabel="task return per episode (training)")
+    # How far from the goal the training copies are, per step: the rotation error on in-hand
+    # tasks, the object-to-goal distance on the others.
+    for key, label in (("task/rotation_error", "rad"), ("task/goal_distance", "m")):
+        pts = [(r["step"], r[key]) for r in records if r.get(key) is not None]
+        if pts:
+            twin = ax.twinx()
+            twin.plot(*zip(*pts, strict=True), "--", color="tab:red", alpha=0.7)
+            twin.set_ylabel(f"{key.removeprefix('task/').replace('_', ' ')} ({label}), dashed")
+            break
     ax = axes[2]
     keys = sorted({k for r in records for k in r if k.startswith("bonus/")})
     for k in keys:
@@ -394,6 +403,10 @@ class TeacherRun:
                 tally["ep_return"][done] = 0.0
             tally["steps"] += 1
             tally["unstable"] += res.info["unstable_resets"]
+            # The task's raw reward terms (in-hand: the rotation error), per copy-step.
+            tt = tally["task_terms"]
+            for k, v in res.reward_terms.items():
+                tt[k] = tt.get(k, 0.0) + float(v.float().mean())
             obs = res.privileged
         buf = ppo.buffer  # the rollout's observations, actions (as sent: clamped) and dones
         bonus, terms = self.bonus.compute_rollout(
@@ -488,6 +501,7 @@ class TeacherRun:
                     # Copies reset for unstable physics, per copy-step (see BatchedSim).
                     "sim/unstable_rate": tally["unstable"] / (steps * cfg.num_envs),
                     **{f"bonus/{k}": v / steps for k, v in tally["terms"].items()},
+                    **{f"task/{k}": v / steps for k, v in tally["task_terms"].items()},
                     "steps_per_s": per_iter / (t2 - t0),
                     "rollout_s": t1 - t0,
                     "update_s": t2 - t1,

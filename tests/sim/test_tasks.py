@@ -33,7 +33,10 @@ def test_task_steps_with_random_actions_and_keeps_declared_shapes(name):
     for v in ex.values():
         assert torch.isfinite(v.float()).all()
     assert torch.allclose(ex["keypoint_normals"].norm(dim=-1), torch.ones(n, L), atol=1e-4)
-    assert set(res.reward_terms) >= {"reach", "target", "maintain", "success"}
+    if name == "inhand":  # the appendix's in-hand equation, not the template
+        assert set(res.reward_terms) >= {"position", "rotation", "action", "at_goal", "success"}
+    else:
+        assert set(res.reward_terms) >= {"reach", "target", "maintain", "success"}
     # Episodes ran past their limit, so auto-reset happened: counters restarted.
     assert int(sim.steps.max()) <= task.cfg.episode_steps
     sim.close()
@@ -160,7 +163,7 @@ def test_action_shape_is_checked():
 
 
 def test_unknown_task_names_the_registered_ones():
-    names = "box_push, grasping, retrieval, singulation, tiled_retrieval"
+    names = "box_push, grasping, inhand, retrieval, singulation, tiled_retrieval"
     with pytest.raises(ValueError, match=f"registered tasks: {names}"):
         get_task_class("pick_place")
 

@@ -13,12 +13,14 @@ import dataclasses
 from pipeline.sim.tasks.base import Task, TaskConfig
 from pipeline.sim.tasks.box_push import BoxPush
 from pipeline.sim.tasks.grasping import Grasping
+from pipeline.sim.tasks.inhand import InHandReorientation
 from pipeline.sim.tasks.retrieval import Retrieval
 from pipeline.sim.tasks.singulation import Singulation
 from pipeline.sim.tasks.tiled_retrieval import TiledRetrieval
 
 TASKS: dict[str, type[Task]] = {
-    t.name: t for t in (Singulation, Retrieval, BoxPush, TiledRetrieval, Grasping)
+    t.name: t
+    for t in (Singulation, Retrieval, BoxPush, TiledRetrieval, Grasping, InHandReorientation)
 }
 DEFAULT_TASK = "singulation"
 

@@ -658,6 +658,27 @@ class Task(ABC):
         """(N,) bool: the episode cannot succeed any more (e.g. object fell off the table)."""
         return torch.zeros(r["obj_pose"].shape[0], dtype=torch.bool)
 
+    def reward(
+        self,
+        r: dict[str, torch.Tensor],
+        kp_dist: torch.Tensor,
+        gate: torch.Tensor,
+        action: torch.Tensor,
+        state: RewardState,
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Raw reward terms (N,) and success (N,) bool of one step, updating `state`.
+
+        The appendix's template by default (`reward_terms`); a task with its own equation (the
+        in-hand one) overrides this and `weighted_reward`. `action` (N, A) is the clipped action.
+        """
+        return reward_terms(
+            kp_dist, r["obj_pose"][:, :3], r["goal_pose"][:, :3], gate, state, self.cfg
+        )
+
+    def weighted_reward(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(N,) task reward from `reward`'s raw terms and the config's weights."""
+        return weighted_reward(terms, self.cfg)
+
     @property
     def privileged_dim(self) -> int:
         return sum(self.privileged_layout().values())

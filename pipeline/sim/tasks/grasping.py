@@ -25,7 +25,7 @@ import torch
 
 from pipeline.sim.objects import CompositeShape, ObjectShape, ShapePart
 from pipeline.sim.robot import ROBOT_BIT, SCENE_BIT
-from pipeline.sim.tasks.hand_arm import HandArmConfig, HandArmTask
+from pipeline.sim.tasks.hand_arm import HandArmConfig, HandArmTask, add_target_body
 
 _Y_AXIS = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)  # a part's z axis turned onto -y
 _X_AXIS = (np.cos(np.pi / 4), 0.0, np.sin(np.pi / 4), 0.0)  # ... onto +x
@@ -129,23 +129,14 @@ class Grasping(HandArmTask):
             friction=[0.6, 0.005, 0.0001],
             rgba=[0.6, 0.45, 0.3, 1],
         )
-        target = spec.worldbody.add_body(name="target", pos=[x, y, cfg.table_top + 0.1])
-        target.add_freejoint(name="target_joint")
-        volumes = [_volume(p.shape) for p in shape.parts]
-        for k, (part, vol) in enumerate(zip(shape.parts, volumes, strict=True)):
-            gtype, gsize = part.shape.mujoco_geom()
-            target.add_geom(
-                name=f"target_geom{k}" if k else "target_geom",
-                type=getattr(mujoco.mjtGeom, f"mjGEOM_{gtype.upper()}"),
-                size=gsize,
-                pos=list(part.pos),
-                quat=list(part.quat),
-                mass=mass * vol / sum(volumes),  # one density over the parts
-                contype=SCENE_BIT,
-                conaffinity=SCENE_BIT | ROBOT_BIT,
-                friction=[cfg.object_friction, 0.005, 0.0001],
-                rgba=[0.85, 0.85, 0.8, 1] if cfg.object == "mug" else [0.2, 0.2, 0.22, 1],
-            )
+        add_target_body(
+            spec,
+            shape,
+            mass,
+            pos=(x, y, cfg.table_top + 0.1),
+            friction=cfg.object_friction,
+            rgba=(0.85, 0.85, 0.8, 1) if cfg.object == "mug" else (0.2, 0.2, 0.22, 1),
+        )
 
     def start_pose(self, model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
         """`start_pos`, raised where the object is tall (the drill) so that the fingertips
@@ -175,14 +166,3 @@ class Grasping(HandArmTask):
 
     def contact_gate(self, r: dict[str, torch.Tensor], tip: torch.Tensor) -> torch.Tensor:
         return tip | (r["target_contact"][:, 0] > 0)
-
-
-def _volume(shape: ObjectShape) -> float:
-    s = shape.size
-    if shape.kind in ("box", "book"):
-        return float(np.prod(s))
-    if shape.kind == "sphere":
-        return 4 / 3 * np.pi * s[0] ** 3
-    if shape.kind == "cylinder":
-        return np.pi * s[0] ** 2 * s[1]
-    return np.pi * s[0] ** 2 * s[1] + 4 / 3 * np.pi * s[0] ** 3  # capsule

@@ -16,7 +16,9 @@ import numpy as np
 import torch
 
 from pipeline.sim.ik import ArmHandActionConfig, ArmHandController, DiffIK, IKConfig
+from pipeline.sim.objects import CompositeShape, ObjectShape, ShapePart
 from pipeline.sim.robot import (
+    ROBOT_BIT,
     SCENE_BIT,
     XARM7_HOME,
     ArmConfig,
@@ -84,6 +86,50 @@ def add_open_box(
     }
     for name, (size, pos) in walls.items():
         spec.worldbody.add_geom(name=name, size=size, pos=pos, **wall_kw)
+
+
+def shape_volume(shape: ObjectShape) -> float:
+    """Volume (m^3) of a primitive."""
+    s = shape.size
+    if shape.kind in ("box", "book"):
+        return float(np.prod(s))
+    if shape.kind == "sphere":
+        return 4 / 3 * np.pi * s[0] ** 3
+    if shape.kind == "cylinder":
+        return np.pi * s[0] ** 2 * s[1]
+    return np.pi * s[0] ** 2 * s[1] + 4 / 3 * np.pi * s[0] ** 3  # capsule
+
+
+def add_target_body(
+    spec: mujoco.MjSpec,
+    shape: ObjectShape | CompositeShape,
+    mass: float,
+    pos: tuple[float, float, float],
+    friction: float,
+    rgba: tuple[float, float, float, float],
+) -> mujoco.MjsBody:
+    """The free body named 'target': one geom per primitive (a composite's parts placed in the
+    body frame), `mass` spread over them by volume (one density), colliding with the scene and
+    the robot. The first geom is 'target_geom', the others 'target_geom<k>'."""
+    parts = shape.parts if isinstance(shape, CompositeShape) else (ShapePart(shape),)
+    target = spec.worldbody.add_body(name="target", pos=list(pos))
+    target.add_freejoint(name="target_joint")
+    volumes = [shape_volume(p.shape) for p in parts]
+    for k, (part, vol) in enumerate(zip(parts, volumes, strict=True)):
+        gtype, gsize = part.shape.mujoco_geom()
+        target.add_geom(
+            name=f"target_geom{k}" if k else "target_geom",
+            type=getattr(mujoco.mjtGeom, f"mjGEOM_{gtype.upper()}"),
+            size=gsize,
+            pos=list(part.pos),
+            quat=list(part.quat),
+            mass=mass * vol / sum(volumes),
+            contype=SCENE_BIT,
+            conaffinity=SCENE_BIT | ROBOT_BIT,
+            friction=[friction, 0.005, 0.0001],
+            rgba=list(rgba),
+        )
+    return target
 
 
 class HandArmTask(Task):
