@@ -2,7 +2,8 @@
 
 A change to the robot or a scene is checked against these before anything is trained on it:
 singulation's press-and-drag, retrieval's hook-and-lift from both of its starts and the same
-hook-and-lift on tiled retrieval's near-row cubes, grasping's mug handle pinch (success rates
+hook-and-lift on tiled retrieval's near-row cubes, grasping's mug handle pinch, board lifting's
+squeeze-and-lift (success rates
 over seeded copies) and the
 scripted approach (share of copies whose palmar keypoints touch the target, with the paper's
 distance and force thresholds). Run it on two checkouts to compare robot models: the figures
@@ -19,7 +20,13 @@ from pathlib import Path
 import torch
 
 from pipeline.sim.batch import BatchedSim
-from pipeline.sim.scripted import HandlePinch, HookAndLift, PressAndDrag, approach_actions
+from pipeline.sim.scripted import (
+    HandlePinch,
+    HookAndLift,
+    PressAndDrag,
+    SqueezeAndLift,
+    approach_actions,
+)
 
 
 def solved(task: str, policy_cls, num_envs: int, seed: int, threads: int) -> dict[str, float]:
@@ -80,6 +87,9 @@ def main() -> None:
             )
         rows[f"handle_pinch/mug/seed{seed}"] = solved(
             "grasping:object=mug", HandlePinch, args.num_envs, seed, args.threads
+        )
+        rows[f"squeeze_and_lift/board/seed{seed}"] = solved(
+            "board_lifting", SqueezeAndLift, args.num_envs, seed, args.threads
         )
         rows[f"approach/seed{seed}"] = approach(args.num_envs, seed, args.threads)
     for name, r in rows.items():

@@ -173,6 +173,13 @@ def _deploy(
         get_task_class(name)
         task = make_task(name)
     if not isinstance(task, HandArmTask):
+        from pipeline.sim.tasks.bimanual import BimanualTask
+
+        if isinstance(task, BimanualTask):
+            raise ValueError(
+                f"deploy drives one xArm + LEAP hand; {task.name!r} needs two, and the two-arm "
+                "rig is not built yet (teacher, collect and distill take the task)"
+            )
         raise ValueError(
             f"deploy drives the xArm + LEAP hand; task {task.name!r} has no such robot"
         )

@@ -220,7 +220,7 @@ def train_student(
 
     spec_task = make_task(task)
     student_cfg = StudentConfig(
-        proprio_dim=len(spec_task.robot.arm_joints) + len(spec_task.robot.hand_qpos),
+        proprio_dim=spec_task.proprio_dim,
         action_dim=spec_task.action_dim,
     )
     check_features(plain, student_cfg)

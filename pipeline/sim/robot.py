@@ -198,12 +198,23 @@ def _set_inertial(body: mujoco.MjsBody, mass: float, com, inertia, iquat) -> Non
     body.explicitinertial = True  # the geoms only collide; they add no mass
 
 
-def build_arm(spec: mujoco.MjSpec, cfg: ArmConfig, base_pos=(0.0, 0.0, 0.0)) -> ArmNames:
-    """Add the xArm7 to `spec.worldbody`; returns its element names."""
+def build_arm(
+    spec: mujoco.MjSpec,
+    cfg: ArmConfig,
+    base_pos=(0.0, 0.0, 0.0),
+    prefix: str = "",
+    base_quat=(1.0, 0.0, 0.0, 0.0),
+) -> ArmNames:
+    """Add the xArm7 to `spec.worldbody`; returns its element names (each with `prefix`: two
+    arms in one scene need different ones)."""
     if spec.compiler.degree:
         raise ValueError("build_arm expects a spec in radians: set spec.compiler.degree = False")
-    names = ArmNames()
-    parent = spec.worldbody.add_body(name=names.base_body, pos=list(base_pos))
+    names = ArmNames(
+        base_body=f"{prefix}xarm_base",
+        flange_body=f"{prefix}xarm_link7",
+        flange_site=f"{prefix}flange",
+    )
+    parent = spec.worldbody.add_body(name=names.base_body, pos=list(base_pos), quat=list(base_quat))
     _set_inertial(parent, *XARM7_INERTIALS[0])
     parent.add_geom(
         type=mujoco.mjtGeom.mjGEOM_CYLINDER,
@@ -218,11 +229,11 @@ def build_arm(spec: mujoco.MjSpec, cfg: ArmConfig, base_pos=(0.0, 0.0, 0.0)) -> 
     for i, (alpha, a, d) in enumerate(rows):
         # Modified D-H: T = RotX(alpha) TransX(a) RotZ(q) TransZ(d); RotZ(q) is the joint.
         pos = [a, -d * np.sin(alpha), d * np.cos(alpha)]
-        body = parent.add_body(name=f"xarm_link{i + 1}", pos=pos, quat=_quat_x(alpha))
+        body = parent.add_body(name=f"{prefix}xarm_link{i + 1}", pos=pos, quat=_quat_x(alpha))
         _set_inertial(body, *XARM7_INERTIALS[i + 1])
         body.gravcomp = 1.0  # the vendor controller compensates gravity
         joint = body.add_joint(
-            name=f"xarm_joint{i + 1}",
+            name=f"{prefix}xarm_joint{i + 1}",
             type=mujoco.mjtJoint.mjJNT_HINGE,
             axis=[0, 0, 1],
             range=list(XARM7_LIMITS[i]),
@@ -257,7 +268,7 @@ def build_arm(spec: mujoco.MjSpec, cfg: ArmConfig, base_pos=(0.0, 0.0, 0.0)) -> 
             body.add_geom(
                 type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[cfg.link_radius, 0, 0], **geom_kw
             )
-        act = spec.add_actuator(name=f"xarm_act{i + 1}", target=joint.name)
+        act = spec.add_actuator(name=f"{prefix}xarm_act{i + 1}", target=joint.name)
         act.trntype = mujoco.mjtTrn.mjTRN_JOINT
         act.set_to_position(kp=cfg.kp[i], kv=cfg.kv[i])
         act.ctrlrange = list(XARM7_LIMITS[i])
@@ -607,13 +618,17 @@ def add_robot(
     hand_cfg: HandConfig | None = None,
     side: Side = "right",
     base_pos=(0.0, 0.0, 0.0),
+    arm_prefix: str = "",
+    base_quat=(1.0, 0.0, 0.0, 0.0),
 ) -> tuple[ArmNames, HandNames]:
-    """Add the arm with a hand on its flange to `spec`."""
-    arm = build_arm(spec, arm_cfg or ArmConfig(), base_pos=base_pos)
+    """Add the arm with a hand on its flange to `spec` (a right hand's names start with
+    "rh_", a left one's with "lh_"; the arm's with `arm_prefix`)."""
+    arm = build_arm(spec, arm_cfg or ArmConfig(), base_pos=base_pos, prefix=arm_prefix,
+                    base_quat=base_quat)  # fmt: skip
     flange = spec.body(arm.flange_body)
     prefix = "rh_" if side == "right" else "lh_"
     hand = build_hand(spec, flange, hand_cfg or HandConfig(), side=side, prefix=prefix)
     # The wrist capsule sits inside the palm's root: they never collide.
     spec.add_exclude(bodyname1=arm.flange_body, bodyname2=hand.root_body)
-    spec.add_exclude(bodyname1="xarm_link6", bodyname2=hand.root_body)
+    spec.add_exclude(bodyname1=f"{arm_prefix}xarm_link6", bodyname2=hand.root_body)
     return arm, hand

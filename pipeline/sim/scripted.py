@@ -352,3 +352,60 @@ class HandlePinch:
             acts[i, :3] = np.clip(self.gain * (target - mid[i]) / cfg.pos_scale, -1, 1)
             acts[i, 6:] = np.clip((hand - hand_now[i]) / cfg.hand_scale, -1, 1)
         return torch.as_tensor(acts, dtype=torch.float32)
+
+
+class SqueezeAndLift:
+    """A scripted board-lifting solution: both hands (fingers down, palms facing each other) go
+    beside the board's ends, press it between their palms and lift it.
+
+    Phases by control step (every copy resets together): approach beside the ends with a gap,
+    press in by `press` (the arm servos push the palm against the board), then rise while
+    pressing. Each arm's action drives its flange towards its target and holds its start
+    orientation; the hands keep their joints.
+    """
+
+    def __init__(
+        self,
+        sim,
+        press: float = 0.03,
+        lift: float = 0.40,
+        tip_height: float = 0.015,
+        approach_steps: int = 15,
+        press_steps: int = 10,
+    ):
+        from pipeline.sim.tasks.bimanual import SIDES, BimanualTask
+
+        if not isinstance(sim.task, BimanualTask):
+            raise ValueError(f"SqueezeAndLift needs a bimanual task, not {sim.task.name!r}")
+        self.sim, self.task, self.sides = sim, sim.task, SIDES
+        self.press, self.lift, self.tip_height = press, lift, tip_height
+        self.approach_steps, self.press_steps = approach_steps, press_steps
+        self.rot = {s: rot for s, (_, rot) in self.task.start_poses().items()}
+        self.k = 0
+
+    def __call__(self) -> torch.Tensor:
+        sim, task = self.sim, self.task
+        cfg = task.cfg
+        reads = sim._obs["reads"]
+        obj = sim.explore["object_pose"].double().numpy()[:, :3]
+        half_y = cfg.board_size[1] / 2
+        acts = np.zeros((sim.num_envs, task.action_dim))
+        a = cfg.action
+        for j, (side, sign) in enumerate(zip(self.sides, (-1.0, 1.0), strict=True)):
+            pos = reads[f"{side}_flange_pos"].double().numpy()
+            mat = np.swapaxes(reads[f"{side}_flange_axes"].double().numpy(), 1, 2)
+            tips = reads[f"{side}_tip_pos"].double().numpy()
+            # The hand's reach below the flange (fingers down): the tips at the board's middle.
+            reach = (pos[:, 2] - tips[:, :3, 2].mean(1))[:, None]
+            grip_z = cfg.table_top + cfg.board_size[2] / 2 + self.tip_height + reach[:, 0]
+            # The palmar plate is about 2 cm off the flange axis, towards the board.
+            gap = 0.02 + 0.03 if self.k < self.approach_steps else 0.02 - self.press
+            target = np.stack([obj[:, 0], obj[:, 1] + sign * (half_y + gap), grip_z], axis=1)
+            if self.k >= self.approach_steps + self.press_steps:
+                target[:, 2] = grip_z + self.lift
+            acts[:, 22 * j : 22 * j + 3] = np.clip((target - pos) / a.pos_scale, -1, 1)
+            for i in range(sim.num_envs):
+                err = mat_to_rotvec(self.rot[side] @ mat[i].T)
+                acts[i, 22 * j + 3 : 22 * j + 6] = np.clip(err / a.rot_scale, -1, 1)
+        self.k += 1
+        return torch.as_tensor(acts, dtype=torch.float32)

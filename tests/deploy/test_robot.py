@@ -170,7 +170,7 @@ def test_hold_stops_the_arm_where_it_is(rig):
 def test_bad_rig_inputs_are_refused(rig):
     with pytest.raises(ValueError, match="qpos"):
         rig.reset_to(np.zeros(3), np.zeros(3))
-    with pytest.raises(ValueError, match="22-d .arm and hand. or 16-d .hand-only. actions"):
+    with pytest.raises(ValueError, match=r"22-d \(arm and hand\) or 16-d \(hand-only\) actions"):
         SimRig("box_push")
     with pytest.raises(ValueError, match="delays"):
         CameraTiming(delay_min_s=0.05, delay_max_s=0.01)

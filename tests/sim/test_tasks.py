@@ -23,7 +23,7 @@ def test_task_steps_with_random_actions_and_keeps_declared_shapes(name):
         assert res.privileged.shape == (n, task.privileged_dim)
         assert torch.isfinite(res.privileged).all() and torch.isfinite(res.proprio).all()
         assert torch.isfinite(res.reward).all()
-    assert res.proprio.shape == (n, 2 if name == "box_push" else 23)
+    assert res.proprio.shape == (n, task.proprio_dim)
     ex = res.explore
     assert ex["keypoints"].shape == ex["keypoint_normals"].shape == (n, L, 3)
     assert ex["keypoint_force"].shape == ex["keypoint_distance"].shape == (n, L)
@@ -163,7 +163,7 @@ def test_action_shape_is_checked():
 
 
 def test_unknown_task_names_the_registered_ones():
-    names = "box_push, grasping, inhand, retrieval, singulation, tiled_retrieval"
+    names = "board_lifting, box_push, grasping, inhand, retrieval, singulation, tiled_retrieval"
     with pytest.raises(ValueError, match=f"registered tasks: {names}"):
         get_task_class("pick_place")
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 
 from pipeline.sim.tasks.base import Task, TaskConfig
+from pipeline.sim.tasks.bimanual import BoardLifting
 from pipeline.sim.tasks.box_push import BoxPush
 from pipeline.sim.tasks.grasping import Grasping
 from pipeline.sim.tasks.inhand import InHandReorientation
@@ -20,7 +21,15 @@ from pipeline.sim.tasks.tiled_retrieval import TiledRetrieval
 
 TASKS: dict[str, type[Task]] = {
     t.name: t
-    for t in (Singulation, Retrieval, BoxPush, TiledRetrieval, Grasping, InHandReorientation)
+    for t in (
+        Singulation,
+        Retrieval,
+        BoxPush,
+        TiledRetrieval,
+        Grasping,
+        InHandReorientation,
+        BoardLifting,
+    )
 }
 DEFAULT_TASK = "singulation"
 

@@ -220,6 +220,7 @@ class Task(ABC):
     # Filled by subclasses in `build`.
     target_shape: ObjectShape
     action_dim: int
+    proprio_dim: int  # width of `proprio`: the joint positions a real robot reports
 
     def __init__(self, cfg: TaskConfig | None = None):
         self.cfg = cfg if cfg is not None else self.Config()
@@ -691,6 +692,9 @@ class RewardState:
     reach_min: torch.Tensor  # (N, L) running minimum keypoint-to-surface distance
     goal_min: torch.Tensor  # (N,) running minimum object-to-goal distance under contact
     hold: torch.Tensor  # (N,) consecutive steps with the goal indicator on
+    # (N,) running maximum of a task's progress under contact (the bimanual reward); NaN until
+    # the episode's first reading starts it.
+    progress_max: torch.Tensor
 
     @staticmethod
     def create(n: int, num_keypoints: int, cfg: TaskConfig) -> RewardState:
@@ -699,6 +703,7 @@ class RewardState:
             reach_min=torch.full((n, num_keypoints), cfg.reach_init),
             goal_min=torch.full((n,), cfg.goal_init),
             hold=torch.zeros(n, dtype=torch.long),
+            progress_max=torch.full((n,), float("nan")),
         )
 
     def reset(self, mask: torch.Tensor, cfg: TaskConfig) -> None:
@@ -706,6 +711,7 @@ class RewardState:
         self.reach_min[mask] = cfg.reach_init
         self.goal_min[mask] = cfg.goal_init
         self.hold[mask] = 0
+        self.progress_max[mask] = float("nan")
 
 
 def reward_terms(

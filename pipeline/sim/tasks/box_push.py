@@ -86,6 +86,7 @@ class BoxPush(Task):
     Config = BoxPushConfig
     cfg: BoxPushConfig
     action_dim = BallController.action_dim
+    proprio_dim = 2  # the ball's position
     arena = 6.0
     # Without an entropy bonus the policy's std collapses (entropy 2.4 -> 0 by 2M steps) on
     # whichever start it solves first, and on some fresh seeds it never finds the other one.

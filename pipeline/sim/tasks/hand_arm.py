@@ -138,6 +138,7 @@ class HandArmTask(Task):
     cfg: HandArmConfig
     Config = HandArmConfig
     action_dim = ArmHandController.action_dim
+    proprio_dim = 23  # 7 arm + 16 hand joint positions
     num_non_targets = 0
 
     def build_spec(self) -> mujoco.MjSpec:

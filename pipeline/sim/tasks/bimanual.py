@@ -1,0 +1,426 @@
+"""Two xArm7 + LEAP robots: the bimanual task base and Bimanual Board Lifting.
+
+Robots: a right hand on one arm and a mirrored left hand on another, the bases 0.60 m apart and
+0.50 m behind the object along the arms' forward axis (+x), as in the published bimanual tasks.
+Element names say which robot: the arms' start with "r_" / "l_", the hands' with "rh_" /
+"lh_"; per-robot sensor reads are keyed "r_..." / "l_...".
+
+The action is both arms' delta flange poses and both hands' delta joint targets (2 x 22 = 44,
+right first), each half through the single-arm `ArmHandController`; proprioception is both
+robots' 23 joints (46). ContactExplorer sees both hands' keypoints: the right hand's fingers
+are fingers 0-3 of its counter, the left hand's 4-7.
+
+Reward (appendix, bimanual): r = w_r/2 (Delta^r + Delta^l) + w_t c_t max(phi_t - phibar_{t-1}, 0)
++ maintain + success, the per-hand reach deltas of the template (both hands have 12 keypoints,
+so their average is the mean over all 24), phibar the running maximum of the progress phi under
+the gate (it starts at the episode's first reading), success once the goal indicator has held
+for `success_hold_steps` steps.
+
+Bimanual Board Lifting: a board 0.50 x 0.30 x 0.06 m of density 20 (0.18 kg), its long side
+between the hands, on a table whose top is at z 0.20 (the published frame's); phi = the lowest
+z of the board, the goal indicator |phi - h*| < 0.05 m with h* = 0.50 m (the paper's) under
+the gate; gate: a keypoint contact from each hand, or the board on the table (the published
+code's); w_r = 5, w_t = 300, w_s = 4000; 120 steps (the published 360 at 30 Hz), success held
+for 17 steps (their 50 at 30 Hz). The hands start above the board's ends, fingers down, palms
+facing each other.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+import torch
+
+from pipeline.sim.ik import ArmHandActionConfig, ArmHandController, DiffIK, IKConfig
+from pipeline.sim.objects import ObjectShape
+from pipeline.sim.robot import (
+    ROBOT_BIT,
+    SCENE_BIT,
+    XARM7_HOME,
+    ArmConfig,
+    HandConfig,
+    RobotIndex,
+    add_robot,
+    base_spec,
+)
+from pipeline.sim.tasks.base import RewardState, Task, TaskConfig
+
+SIDES = ("r", "l")  # right robot first, everywhere (actions, proprio, keypoints)
+# Flange orientations (columns: flange axes in the world): fingers down (flange z = -z), the
+# palmar side (flange +x) facing the other hand.
+PALM_TO_LEFT = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # right hand
+PALM_TO_RIGHT = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # left hand
+
+
+class BimanualController:
+    """Batched: (N, 44) actions -> ctrl, one `ArmHandController` per robot (right, then left)."""
+
+    action_dim = 2 * ArmHandController.action_dim
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        robots: tuple[RobotIndex, RobotIndex],
+        n: int,
+        cfg: ArmHandActionConfig | None = None,
+    ):
+        self.parts = [ArmHandController(model, idx, n, cfg) for idx in robots]
+        self.sensor_keys = tuple(f"{s}_{k}" for s in SIDES for k in ArmHandController.sensor_keys)
+        self.ctrl = np.zeros((n, model.nu))
+
+    def reset_copy(self, i: int, data: mujoco.MjData) -> None:
+        for p in self.parts:
+            p.reset_copy(i, data)
+        self.ctrl[i] = data.ctrl
+
+    def compute(self, reads: dict, action: np.ndarray) -> np.ndarray:
+        a = ArmHandController.action_dim
+        for k, (side, part) in enumerate(zip(SIDES, self.parts, strict=True)):
+            sub = {key: reads[f"{side}_{key}"] for key in ArmHandController.sensor_keys}
+            c = part.compute(sub, action[:, k * a : (k + 1) * a])
+            idx = part.index
+            self.ctrl[:, idx.arm_act] = c[:, idx.arm_act]
+            self.ctrl[:, idx.hand_act] = c[:, idx.hand_act]
+        return self.ctrl
+
+
+@dataclass(frozen=True)
+class BimanualConfig(TaskConfig):
+    """Two robots (our frame: the bases at y = -/+ base_offset, facing +x)."""
+
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    hand: HandConfig = field(default_factory=HandConfig)
+    action: ArmHandActionConfig = field(default_factory=ArmHandActionConfig)
+    ik: IKConfig = field(default_factory=IKConfig)
+    base_offset: float = 0.30  # m: the bases 0.60 m apart
+    object_x: float = 0.50  # m in front of the bases
+    start_joint_noise: float = 0.02  # rad, uniform on every start joint (clipped to range)
+    w_reach: float = 5.0
+    w_target: float = 300.0
+    w_success: float = 4000.0
+    success_hold_steps: int = 17
+
+
+class BimanualTask(Task):
+    """Base class of the two-robot tasks: scene, reads, controller, observation, reward."""
+
+    cfg: BimanualConfig
+    Config = BimanualConfig
+    action_dim = BimanualController.action_dim
+    proprio_dim = 46
+
+    # ----- scene ----------------------------------------------------------------------------
+    def build_spec(self) -> mujoco.MjSpec:
+        cfg = self.cfg
+        spec = base_spec(**cfg.physics())
+        spec.worldbody.add_geom(
+            name="floor",
+            type=mujoco.mjtGeom.mjGEOM_PLANE,
+            size=[2, 2, 0.05],
+            contype=SCENE_BIT,
+            conaffinity=SCENE_BIT | 2,
+            rgba=[0.55, 0.6, 0.65, 1],
+        )
+        self.names = {}
+        for side, y in (("r", -cfg.base_offset), ("l", cfg.base_offset)):
+            arm, hand = add_robot(
+                spec,
+                cfg.arm,
+                cfg.hand,
+                side="right" if side == "r" else "left",
+                base_pos=(0.0, y, 0.0),
+                arm_prefix=f"{side}_",
+            )
+            self.names[side] = (arm, hand)
+        self.build_scene(spec)
+        return spec
+
+    def build_scene(self, spec: mujoco.MjSpec) -> None:
+        """Add the task's objects; the movable object is a body named 'target'."""
+        raise NotImplementedError
+
+    def start_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per robot ("r", "l"): the flange's start position (3,) and orientation (3, 3)."""
+        raise NotImplementedError
+
+    def _resolve(self, model: mujoco.MjModel) -> None:
+        self.robots = {s: RobotIndex.build(model, *self.names[s]) for s in SIDES}
+        super()._resolve(model)
+        self._start_q = {}
+        for s, (pos, rot) in self.start_poses().items():
+            ik = DiffIK(model, self.robots[s], self.cfg.ik)
+            q, err = ik.solve(np.array(XARM7_HOME), pos, rot)
+            if np.linalg.norm(err[:3]) > 1e-3 or np.linalg.norm(err[3:]) > 1e-2:
+                raise ValueError(f"{self.name}: the {s} start {pos} is not reachable")
+            self._start_q[s] = q
+        self._lock = threading.Lock()
+
+    def keypoint_site_names(self) -> list[str]:
+        return [k for s in SIDES for k in self.names[s][1].keypoint_sites]
+
+    def keypoint_fingers(self) -> list[int]:
+        return [f + 4 * i for i, s in enumerate(SIDES) for f in self.names[s][1].keypoint_finger]
+
+    def keypoint_is_tip(self) -> list[bool]:
+        out = []
+        for s in SIDES:
+            hand = self.names[s][1]
+            tips = set(hand.fingertip_bodies)
+            out += [k.removesuffix("_kp") in tips for k in hand.keypoint_sites]
+        return out
+
+    def keypoint_hand(self) -> np.ndarray:
+        """(L,) 0 for the right hand's keypoints, 1 for the left's."""
+        return np.asarray(self.keypoint_fingers()) // 4
+
+    def make_controller(self, model: mujoco.MjModel, n: int) -> BimanualController:
+        return BimanualController(model, (self.robots["r"], self.robots["l"]), n, self.cfg.action)
+
+    def reset_robots(self, model, data, rng) -> None:
+        """Both robots at their start joints (with noise), hands open, at rest."""
+        jn = self.cfg.start_joint_noise
+        for s in SIDES:
+            idx = self.robots[s]
+            q = self._start_q[s] + rng.uniform(-jn, jn, 7)
+            q = np.clip(q, idx.arm_range[:, 0], idx.arm_range[:, 1])
+            data.qpos[idx.arm_qpos] = q
+            data.ctrl[idx.arm_act] = q
+            hand = np.clip(rng.uniform(-jn, jn, 16), idx.hand_range[:, 0], idx.hand_range[:, 1])
+            data.qpos[idx.hand_qpos] = hand
+            data.ctrl[idx.hand_act] = hand
+
+    # ----- reads ------------------------------------------------------------------------------
+    def sensor_groups(self) -> dict[str, list[tuple[str, str, str]]]:
+        groups = super().sensor_groups()
+        for s in SIDES:
+            arm, hand = self.names[s]
+            palm = ("XBODY", hand.root_body)
+            tips = [("XBODY", b) for b in hand.fingertip_bodies]
+            flange = ("SITE", arm.flange_site)
+            groups |= {
+                f"{s}_arm_q": [("JOINTPOS", "JOINT", j) for j in arm.joints],
+                f"{s}_hand_q": [("JOINTPOS", "JOINT", j) for j in hand.joints],
+                f"{s}_palm_pos": [("FRAMEPOS", *palm)],
+                f"{s}_palm_quat": [("FRAMEQUAT", *palm)],
+                f"{s}_palm_linvel": [("FRAMELINVEL", *palm)],
+                f"{s}_palm_angvel": [("FRAMEANGVEL", *palm)],
+                f"{s}_tip_pos": [("FRAMEPOS", *o) for o in tips],
+                f"{s}_tip_quat": [("FRAMEQUAT", *o) for o in tips],
+                f"{s}_tip_linvel": [("FRAMELINVEL", *o) for o in tips],
+                f"{s}_tip_angvel": [("FRAMEANGVEL", *o) for o in tips],
+                f"{s}_flange_pos": [("FRAMEPOS", *flange)],
+                f"{s}_flange_axes": [(f"FRAME{a}AXIS", *flange) for a in "XYZ"],
+                f"{s}_arm_joint_pos": [("FRAMEPOS", "XBODY", b) for b in arm.links],
+                f"{s}_arm_joint_axis": [("FRAMEZAXIS", "XBODY", b) for b in arm.links],
+            }
+        return groups
+
+    def extra_read_shapes(self) -> dict[str, tuple[int, ...]]:
+        return {"tactile": (sum(len(self.robots[s].link_bodies) for s in SIDES),)}
+
+    def tactile_geom_links(self, model: mujoco.MjModel) -> np.ndarray:
+        right, left = self.robots["r"].geom_link, self.robots["l"].geom_link
+        n_right = len(self.robots["r"].link_bodies)
+        return np.where(left >= 0, left + n_right, right)
+
+    # ----- batch ------------------------------------------------------------------------------
+    def privileged_layout(self) -> dict[str, int]:
+        per = {
+            "hand_root_pose": 7,
+            "hand_root_vel": 6,
+            "fingertip_pose": 28,
+            "fingertip_vel": 24,
+            "joint_pos": 23,
+            "rel_hand_target": 3,
+            "rel_tips_target": 12,
+            "tactile": len(self.robots["r"].link_bodies),
+        }
+        out = {f"{s}_{k}": v for s in SIDES for k, v in per.items()}
+        return out | {
+            "target_pose": 7,
+            "target_vel": 6,
+            "goal_pos": 3,
+            "rel_hands": 3,
+            "prev_action": self.action_dim,
+        }
+
+    def privileged(self, r: dict[str, torch.Tensor], prev_action: torch.Tensor) -> torch.Tensor:
+        n = prev_action.shape[0]
+        obj = r["obj_pos"]
+        n_link = len(self.robots["r"].link_bodies)
+        parts = []
+        for k, s in enumerate(SIDES):
+            parts += [
+                r[f"{s}_palm_pos"],
+                r[f"{s}_palm_quat"],
+                r[f"{s}_palm_linvel"],
+                r[f"{s}_palm_angvel"],
+                torch.cat([r[f"{s}_tip_pos"], r[f"{s}_tip_quat"]], dim=2).reshape(n, -1),
+                torch.cat([r[f"{s}_tip_linvel"], r[f"{s}_tip_angvel"]], dim=2).reshape(n, -1),
+                r[f"{s}_arm_q"],
+                r[f"{s}_hand_q"],
+                r[f"{s}_palm_pos"] - obj,
+                (r[f"{s}_tip_pos"] - obj[:, None]).reshape(n, -1),
+                r["tactile"][:, k * n_link : (k + 1) * n_link],
+            ]
+        parts += [
+            r["obj_pose"],
+            r["obj_vel"],
+            r["goal_pose"][:, :3],
+            r["l_palm_pos"] - r["r_palm_pos"],
+            prev_action,
+        ]
+        return torch.cat(parts, dim=1)
+
+    def proprio(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
+        return torch.cat([r[f"{s}_{k}"] for s in SIDES for k in ("arm_q", "hand_q")], dim=1)
+
+    def hands_touch(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(N,) bool: a keypoint of each hand touches the object."""
+        touch = r["kp_force"] > self.cfg.contact_force  # (N, L)
+        hand = torch.as_tensor(self.keypoint_hand())
+        return touch[:, hand == 0].any(dim=1) & touch[:, hand == 1].any(dim=1)
+
+    def progress(self, r: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N,) progress phi and (N,) its distance to the goal (the indicator's quantity)."""
+        raise NotImplementedError
+
+    def goal_tolerance(self) -> float:
+        raise NotImplementedError
+
+    def reward(
+        self,
+        r: dict[str, torch.Tensor],
+        kp_dist: torch.Tensor,
+        gate: torch.Tensor,
+        action: torch.Tensor,
+        state: RewardState,
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """The appendix's bimanual terms (see the module docstring); updates `state`."""
+        cfg = self.cfg
+        reach = (state.reach_min - kp_dist).clamp(min=0.0).mean(dim=1)  # = the hands' average
+        state.reach_min = torch.minimum(state.reach_min, kp_dist)
+        phi, miss = self.progress(r)
+        best = torch.where(torch.isnan(state.progress_max), phi, state.progress_max)
+        target = ((phi - best) * gate).clamp(min=0.0)
+        state.progress_max = torch.where(gate & (phi > best), phi, best)
+        at_goal = gate & (miss < self.goal_tolerance())
+        state.hold = (state.hold + 1) * at_goal
+        success = state.hold >= cfg.success_hold_steps
+        terms = {
+            "reach": reach,
+            "target": target,
+            "maintain": at_goal.float(),
+            "success": success.float(),
+            "progress": phi,
+            "goal_distance": miss,
+        }
+        return terms, success
+
+
+@dataclass(frozen=True)
+class BoardLiftConfig(BimanualConfig):
+    """Board, table and goal (our frame, metres)."""
+
+    table_top: float = 0.20
+    board_size: tuple[float, float, float] = (0.30, 0.50, 0.06)  # x, y (between the hands), z
+    board_density: float = 20.0
+    board_friction: float = 0.8
+    target_height: float = 0.50  # h*: the board's lowest point this high (world z)
+    height_tolerance: float = 0.05  # delta_h
+    xy_noise: float = 0.01  # m, uniform per axis per episode
+    yaw_noise: float = 0.05  # rad
+    episode_steps: int = 120
+    # The flanges start this far outside the board's ends and this high (fingers down).
+    start_gap: float = 0.12
+    start_height: float = 0.50
+    fall_height: float = 0.10  # the board's centre below this: it fell off the table
+
+
+class BoardLifting(BimanualTask):
+    """Lift a wide, light board 0.3 m off a table with two hands."""
+
+    name = "board_lifting"
+    description = (
+        "Bimanual Board Lifting: two xArm + LEAP robots lift a 50 x 30 x 6 cm board until its "
+        "lowest point is 0.5 m high"
+    )
+    Config = BoardLiftConfig
+    cfg: BoardLiftConfig
+
+    def build_scene(self, spec: mujoco.MjSpec) -> None:
+        cfg = self.cfg
+        sx, sy, sz = cfg.board_size
+        self.target_shape = ObjectShape("box", (sx, sy, sz))
+        x = cfg.object_x
+        spec.worldbody.add_geom(
+            name="table",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[0.25, 0.40, 0.01],
+            pos=[x, 0.0, cfg.table_top - 0.01],
+            contype=SCENE_BIT,
+            conaffinity=SCENE_BIT | ROBOT_BIT,
+            friction=[0.6, 0.005, 0.0001],
+            rgba=[0.6, 0.45, 0.3, 1],
+        )
+        body = spec.worldbody.add_body(name="target", pos=[x, 0.0, cfg.table_top + sz / 2])
+        body.add_freejoint(name="target_joint")
+        body.add_geom(
+            name="target_geom",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[sx / 2, sy / 2, sz / 2],
+            mass=cfg.board_density * sx * sy * sz,
+            contype=SCENE_BIT,
+            conaffinity=SCENE_BIT | ROBOT_BIT,
+            friction=[cfg.board_friction, 0.005, 0.0001],
+            rgba=[0.85, 0.75, 0.55, 1],
+        )
+
+    def start_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        cfg = self.cfg
+        y = cfg.board_size[1] / 2 + cfg.start_gap
+        return {
+            "r": (np.array([cfg.object_x, -y, cfg.start_height]), PALM_TO_LEFT),
+            "l": (np.array([cfg.object_x, y, cfg.start_height]), PALM_TO_RIGHT),
+        }
+
+    def contact_group_geoms(self, model: mujoco.MjModel) -> dict[str, list[str]]:
+        return {"table": ["table"]}
+
+    def obstacle_geoms(self) -> list[str]:
+        return ["table"]
+
+    def reset_copy(self, model, data, rng) -> np.ndarray:
+        cfg = self.cfg
+        mujoco.mj_resetData(model, data)
+        self.reset_robots(model, data, rng)
+        xy = np.array([cfg.object_x, 0.0]) + rng.uniform(-1, 1, 2) * cfg.xy_noise
+        yaw = rng.uniform(-1, 1) * cfg.yaw_noise
+        q = self.target_qpos
+        data.qpos[q : q + 3] = [xy[0], xy[1], cfg.table_top + cfg.board_size[2] / 2 + 1e-4]
+        data.qpos[q + 3 : q + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        mujoco.mj_forward(model, data)
+        lift = cfg.target_height + cfg.board_size[2] / 2
+        return np.array([xy[0], xy[1], lift, 1.0, 0.0, 0.0, 0.0])
+
+    def lowest_z(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(N,) the lowest world z of the board (its box's lowest corner)."""
+        half = torch.tensor(self.cfg.board_size, dtype=r["obj_pos"].dtype) / 2
+        half = half * r["scale"][:, 0, :1]  # domain-randomised size
+        return r["obj_pos"][:, 2] - (r["obj_axes"][:, :, 2].abs() * half).sum(dim=1)
+
+    def progress(self, r: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        z = self.lowest_z(r)
+        return z, (z - self.cfg.target_height).abs()
+
+    def goal_tolerance(self) -> float:
+        return self.cfg.height_tolerance
+
+    def contact_gate(self, r: dict[str, torch.Tensor], tip: torch.Tensor) -> torch.Tensor:
+        return self.hands_touch(r) | (r["target_contact"][:, 0] > 0)
+
+    def failed(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
+        return r["obj_pose"][:, 2] < self.cfg.fall_height

@@ -1,0 +1,154 @@
+"""Two robots: the scene, the 44-d action, both hands in ContactExplorer's inputs, the bimanual
+reward, and Board Lifting shown solvable by a scripted squeeze-and-lift."""
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from pipeline.sim.batch import BatchedSim
+from pipeline.sim.scripted import SqueezeAndLift
+from pipeline.sim.tasks import make_task
+from pipeline.sim.tasks.bimanual import BoardLiftConfig, BoardLifting
+
+
+@pytest.fixture(scope="module")
+def task():
+    return make_task("board_lifting")
+
+
+def test_two_robots_placed_as_published_with_names_that_say_which(task):
+    m = task.model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    right, left = (d.xpos[m.body(f"{s}_xarm_base").id] for s in "rl")
+    assert np.allclose(left - right, [0.0, 0.60, 0.0])
+    board = d.xpos[task.target_body]
+    assert np.isclose(board[0] - right[0], 0.50)  # 0.50 m ahead of the bases
+    for prefix in ("rh_", "lh_"):
+        assert m.body(f"{prefix}palm").id >= 0 and m.site(f"{prefix}index_tip").id >= 0
+    assert task.action_dim == 44 and task.proprio_dim == 46
+    assert task.num_keypoints == 24 and task.num_fingers == 8
+    names = task.keypoint_site_names()
+    assert all(n.startswith("rh_") for n in names[:12]) and all(
+        n.startswith("lh_") for n in names[12:]
+    )
+    # The left hand is the right one mirrored: its keypoints mirror the right's through y = 0
+    # when both arms stand at their (mirrored) starts.
+    d.qpos[:] = 0.0
+    for s in "rl":
+        d.qpos[task.robots[s].arm_qpos] = task._start_q[s]
+    mujoco.mj_forward(m, d)
+    kp = d.site_xpos[task.kp_sites]
+    mirrored = kp[12:] * [1.0, -1.0, 1.0]
+    assert np.abs(mirrored - kp[:12]).max() < 0.01
+
+
+def test_each_half_of_the_action_moves_its_own_arm(task):
+    sim = BatchedSim(task, num_envs=1, seed=0, threads=1)
+    sim.reset()
+    start = {s: sim.buf["sensors"][0, task.sensor_index[f"{s}_flange_pos"][0]].copy() for s in "rl"}
+    a = torch.zeros(1, 44)
+    a[0, 2] = 1.0  # the right arm up
+    a[0, 22 + 1] = 1.0  # the left arm towards +y
+    for _ in range(5):
+        sim.step(a)
+    now = {s: sim.buf["sensors"][0, task.sensor_index[f"{s}_flange_pos"][0]] for s in "rl"}
+    dr, dl = now["r"] - start["r"], now["l"] - start["l"]
+    assert dr[2] > 0.05 and abs(dr[1]) < 0.01
+    assert dl[1] > 0.05 and abs(dl[2]) < 0.01
+
+
+def test_a_scripted_squeeze_and_lift_solves_board_lifting(task):
+    """Feasibility: both palms press the board's ends and lift it until its lowest point holds
+    within 5 cm of 0.5 m for 17 steps, under the gate (each hand touches it)."""
+    sim = BatchedSim(task, num_envs=4, seed=0, threads=1)
+    sim.reset()
+    policy = SqueezeAndLift(sim)
+    done = np.zeros(4, dtype=bool)
+    won = np.zeros(4, dtype=bool)
+    paid = np.zeros(4, dtype=bool)  # a gated rise of the running maximum was paid
+    for _ in range(110):
+        res = sim.step(policy())
+        won |= res.success.numpy() & ~done
+        if bool(res.success.any()):
+            assert bool((res.reward_terms["progress"][res.success] > 0.45).all())
+        paid |= (res.reward_terms["target"] > 0).numpy()
+        done |= (res.terminated | res.truncated).numpy()
+        if done.all():
+            break
+    assert int(won.sum()) >= 3, f"{int(won.sum())} of 4 lifted"
+    assert paid[won].all()
+    assert res.info["unstable_resets"] == 0
+
+
+def test_the_reward_pays_gated_rises_of_the_running_maximum_only():
+    task = BoardLifting(BoardLiftConfig(start_joint_noise=0.0))
+    sim = BatchedSim(task, num_envs=1, seed=0, threads=1)
+    sim.reset()
+    res = sim.step(torch.zeros(1, 44))
+    assert float(res.reward_terms["target"][0]) == 0.0
+    assert float(res.reward_terms["gate"][0]) == 1.0  # the board rests on the table
+    q = task.target_qpos
+    d = sim.datas[0]
+
+    def lift_to(z: float):
+        d.qpos[q + 2] = z
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(sim.models[0], d)
+        return sim.step(torch.zeros(1, 44))
+
+    # In the air without either hand: no gate, no progress paid (the maximum stays).
+    res = lift_to(0.40)
+    assert float(res.reward_terms["gate"][0]) == 0.0
+    assert float(res.reward_terms["target"][0]) == 0.0
+    # phi is the board's lowest point (its centre less half the 6 cm, after 0.1 s of falling).
+    assert 0.25 < float(res.reward_terms["progress"][0]) < 0.37
+    assert float(sim.reward_state.progress_max[0]) == pytest.approx(0.20, abs=0.01)
+
+
+def test_deploy_refuses_a_two_robot_task_with_a_clear_error(tmp_path):
+    from pipeline.deploy.run import DeployConfig, run_deploy
+
+    with pytest.raises(ValueError, match="needs two"):
+        run_deploy(
+            DeployConfig(dry_run=True, out=tmp_path, max_steps=2), task=make_task("board_lifting")
+        )
+
+
+def test_teacher_collect_and_distill_take_the_two_robot_task(tmp_path):
+    from pipeline.cli import main
+    from pipeline.distill.collect import CollectConfig, run_collect
+    from pipeline.distill.student import load_student
+
+    teachers, data, students = tmp_path / "t", tmp_path / "d", tmp_path / "s"
+    main(
+        [
+            "teacher", "--task", "board_lifting", "--num-envs", "2", "--total-steps", "32",
+            "--eval-envs", "1", "--threads", "1", "--out", str(teachers), "--no-progress",
+            "--ppo.hidden", "32", "32", "--ppo.epochs", "1", "--ppo.minibatches", "1",
+        ]
+    )  # fmt: skip
+    ckpt = teachers / "board_lifting" / "contact_explorer" / "seed0" / "last.safetensors"
+    easy = BoardLifting(
+        BoardLiftConfig(target_height=0.2, height_tolerance=1.0, success_hold_steps=3)
+    )
+    cfg = CollectConfig(
+        teacher=ckpt, task="board_lifting", num_envs=2, threads=1, out=data, progress=False,
+        episodes=2, flush_every=2,
+    )  # fmt: skip
+    run_collect(cfg, task=easy)
+    info = json.loads((data / "meta" / "info.json").read_text())
+    assert info["features"]["action"]["shape"] == [44]
+    assert info["features"]["observation.state"]["shape"] == [46]
+    main(
+        [
+            "distill", "--dataset", str(data), "--out", str(students), "--epochs", "1",
+            "--eval-episodes", "1", "--eval-envs", "1", "--no-progress", "--threads", "1",
+        ]
+    )  # fmt: skip
+    student, meta = load_student(students / "student.safetensors")
+    assert meta["task"] == "board_lifting"
+    assert (student.cfg.proprio_dim, student.cfg.action_dim) == (46, 44)
