@@ -45,13 +45,11 @@ class RecordedEpisode:
         T = len(self.actions)
         if T < 2:
             raise ValueError(f"an episode to replay needs at least 2 frames, got {T}")
-        if self.actions.ndim != 2 or self.actions.shape[1] not in (
-            ACTION_DIM,
-            HAND_ONLY_ACTION_DIM,
-        ):
+        dims = (ACTION_DIM, HAND_ONLY_ACTION_DIM, 2 * ACTION_DIM)
+        if self.actions.ndim != 2 or self.actions.shape[1] not in dims:
             raise ValueError(
-                f"actions must be (T, {ACTION_DIM}) or (T, {HAND_ONLY_ACTION_DIM}) (hand-only), "
-                f"got {self.actions.shape}"
+                f"actions must be (T, {ACTION_DIM}), (T, {HAND_ONLY_ACTION_DIM}) (hand-only) or "
+                f"(T, {2 * ACTION_DIM}) (two robots), got {self.actions.shape}"
             )
         if self.qpos.ndim != 2 or self.qvel.ndim != 2 or len(self.qpos) != T or len(self.qvel) != T:
             raise ValueError(
@@ -186,8 +184,7 @@ def replay_report(rig: SimRig, episode: RecordedEpisode, wait_s: float = 0.5) ->
             f"the rig reached control step {len(qpos) - 1} of {final}: the replay stopped early"
         )
     a = rig.task.target_qpos
-    idx = rig.task.robot
-    joints = np.concatenate([idx.arm_qpos, idx.hand_qpos])
+    joints = np.concatenate([np.concatenate([i.arm_qpos, i.hand_qpos]) for i in rig._indices])
     errors = [pose_error(qpos[k][a : a + 7], episode.qpos[k, a : a + 7]) for k in range(final + 1)]
     joint_err = max(
         float(np.abs(qpos[k][joints] - episode.qpos[k, joints]).max()) for k in range(final + 1)

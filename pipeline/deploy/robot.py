@@ -39,6 +39,7 @@ from pipeline.sim.batch import BatchedSim
 from pipeline.sim.ik import ArmHandController, HandOnlyController
 from pipeline.sim.tasks import DEFAULT_TASK, Task, make_task
 from pipeline.sim.tasks.base import RewardState
+from pipeline.sim.tasks.bimanual import SIDES, BimanualTask
 from pipeline.sim.tasks.hand_arm import HandArmTask
 
 JOINT_DIM = 23  # 7 arm + 16 hand joint positions, the student's proprio
@@ -53,13 +54,18 @@ HAND_ONLY_ACTION_DIM = HandOnlyController.action_dim
 class JointState:
     """Measured joint positions of the robot at one instant."""
 
-    positions: np.ndarray  # (23,) rad: 7 arm joints, then 16 hand joints (LEAP order)
+    # (23,) rad: 7 arm joints, then 16 hand joints (LEAP order); a two-robot rig: (46,), the
+    # right robot's 23, then the left's.
+    positions: np.ndarray
     timestamp: float  # monotonic seconds of the measurement
 
     def __post_init__(self) -> None:
         p = np.asarray(self.positions, dtype=np.float64)
-        if p.shape != (JOINT_DIM,):
-            raise ValueError(f"JointState.positions must be ({JOINT_DIM},), got {p.shape}")
+        if p.shape not in ((JOINT_DIM,), (2 * JOINT_DIM,)):
+            raise ValueError(
+                f"JointState.positions must be ({JOINT_DIM},) (one robot) or "
+                f"({2 * JOINT_DIM},) (two), got {p.shape}"
+            )
         object.__setattr__(self, "positions", p)
 
 
@@ -172,6 +178,13 @@ class ActionConverter:
         self.controller: ArmHandController | HandOnlyController = task.make_controller(
             task.model, 1
         )
+        # The arm base's frame in the world (a child of the world body): the safety layer's
+        # workspace box is in it. The single-arm scenes put the base at the origin.
+        base = task.model.body(task.arm_names.base_body)
+        self._base_pos = base.pos.copy()
+        self._base_rot = np.zeros(9)
+        mujoco.mju_quat2Mat(self._base_rot, base.quat)
+        self._base_rot = self._base_rot.reshape(3, 3)
         self.action_dim = int(self.controller.action_dim)
         self.scratch = mujoco.MjData(task.model)
         self.joint_low = np.concatenate([self.index.arm_range[:, 0], self.index.hand_range[:, 0]])
@@ -185,9 +198,10 @@ class ActionConverter:
         mujoco.mj_kinematics(self.model, d)
 
     def flange_position(self, q_arm: np.ndarray) -> np.ndarray:
-        """(3,) flange position (m, base frame) for arm joints (7,)."""
+        """(3,) flange position (m, the arm base's frame) for arm joints (7,)."""
         self._kinematics(np.asarray(q_arm, dtype=np.float64))
-        return self.scratch.site_xpos[self.index.flange_site].copy()
+        world = self.scratch.site_xpos[self.index.flange_site]
+        return self._base_rot.T @ (world - self._base_pos)
 
     def flange_pose(self, q_arm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(3,) flange position and (3, 3) rotation for arm joints (7,)."""
@@ -336,6 +350,78 @@ class ArmHandRobot(Robot):
             raise RuntimeError("robot is not connected: use `with robot:` or call connect()")
 
 
+class BimanualRobot(Robot):
+    """Two xArm + LEAP robots as one: the (44,) action is the right robot's 22 then the left's,
+    the (46,) joint state the right's 23 then the left's. Each half runs through its own
+    `ArmHandRobot` (controller, safety layer per arm, driver)."""
+
+    def __init__(self, right: ArmHandRobot, left: ArmHandRobot):
+        self.parts = (right, left)
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return (*self.parts[0].joint_names, *self.parts[1].joint_names)
+
+    @property
+    def action_dim(self) -> int:
+        return sum(p.action_dim for p in self.parts)
+
+    @property
+    def is_connected(self) -> bool:
+        return all(p.is_connected for p in self.parts)
+
+    def connect(self) -> None:
+        for p in self.parts:
+            p.connect()
+
+    def disconnect(self) -> None:
+        try:
+            self.parts[0].disconnect()
+        finally:
+            self.parts[1].disconnect()
+
+    def reanchor(self, targets: np.ndarray | None = None) -> None:
+        for k, p in enumerate(self.parts):
+            p.reanchor(None if targets is None else targets[k * JOINT_DIM : (k + 1) * JOINT_DIM])
+
+    def joint_state(self) -> JointState:
+        states = [p.joint_state() for p in self.parts]
+        return JointState(
+            np.concatenate([s.positions for s in states]), min(s.timestamp for s in states)
+        )
+
+    def send_action(self, action: np.ndarray) -> np.ndarray:
+        """Clip, split and send the (44,) action; returns it as sent."""
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (self.action_dim,):
+            raise ValueError(f"action must have shape ({self.action_dim},), got {a.shape}")
+        half = self.parts[0].action_dim
+        return np.concatenate(
+            [self.parts[0].send_action(a[:half]), self.parts[1].send_action(a[half:])]
+        )
+
+    def hold(self) -> None:
+        for p in self.parts:
+            p.hold()
+
+    @property
+    def last_command(self) -> Command | None:
+        cmds = [p.last_command for p in self.parts]
+        if any(c is None for c in cmds):
+            return None
+        r, left = cmds
+        return Command(
+            np.concatenate([r.action, left.action]),
+            np.concatenate([r.targets, left.targets]),
+            tuple(dict.fromkeys((*r.limited, *left.limited))),
+            JointState(
+                np.concatenate([r.state.positions, left.state.positions]),
+                min(r.state.timestamp, left.state.timestamp),
+            ),
+            hold=r.hold and left.hold,
+        )
+
+
 # ----- the simulated rig ----------------------------------------------------------------------
 
 
@@ -448,9 +534,10 @@ class SimRig:
     ):
         self.cfg = cfg = cfg or SimRigConfig()
         task = make_task(task) if isinstance(task, str) else task
-        if not isinstance(task, HandArmTask) or task.action_dim not in (
-            ACTION_DIM,
-            HAND_ONLY_ACTION_DIM,
+        two = isinstance(task, BimanualTask)
+        if not two and (
+            not isinstance(task, HandArmTask)
+            or task.action_dim not in (ACTION_DIM, HAND_ONLY_ACTION_DIM)
         ):
             raise ValueError(
                 f"the simulated rig needs an xArm + LEAP task with {ACTION_DIM}-d (arm and hand) "
@@ -475,8 +562,12 @@ class SimRig:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._running = False
-        self._arm_q = task.sensor_index["arm_q"][0]
-        self._hand_q = task.sensor_index["hand_q"][0]
+        # Per robot (one, or right then left): its joints' sensors and its index.
+        sides = [f"{s}_" for s in SIDES] if two else [""]
+        self._joint_sensors = [
+            (task.sensor_index[f"{s}arm_q"][0], task.sensor_index[f"{s}hand_q"][0]) for s in sides
+        ]
+        self._indices = [task.robots[s] for s in SIDES] if two else [task.robot]
         self.calibration: RigCalibration = default_rig()
         rng = np.random.default_rng([cfg.seed, 7])
         noise = DepthNoise() if cfg.camera_noise else None
@@ -484,7 +575,15 @@ class SimRig:
             SimRigCamera(self, cal, cfg.camera, cfg.resolution, noise, rng.spawn(1)[0])
             for cal in self.calibration.cameras
         ]
-        self.robot = ArmHandRobot(SimJointDriver(self), task, safety)
+        if two:
+            self.robot: Robot = BimanualRobot(
+                *(
+                    ArmHandRobot(SimJointDriver(self, k), task.arm_view(s), safety)
+                    for k, s in enumerate(SIDES)
+                )
+            )
+        else:
+            self.robot = ArmHandRobot(SimJointDriver(self), task, safety)
 
     # ----- lifecycle --------------------------------------------------------------------------
     def start(self) -> None:
@@ -556,14 +655,14 @@ class SimRig:
                 f"recorded state has qpos {qpos.shape} and qvel {qvel.shape}; this scene needs "
                 f"({m.nq},) and ({m.nv},) (a dataset of another task?)"
             )
-        idx = self.task.robot
         with self.lock:
             mujoco.mj_resetData(m, d)
             if mocap_pos is not None:
                 d.mocap_pos[:] = np.asarray(mocap_pos, dtype=np.float64).reshape(m.nmocap, 3)
             d.qpos[:], d.qvel[:] = qpos, qvel
-            d.ctrl[idx.arm_act] = qpos[idx.arm_qpos]
-            d.ctrl[idx.hand_act] = qpos[idx.hand_qpos]
+            for idx in self._indices:
+                d.ctrl[idx.arm_act] = qpos[idx.arm_qpos]
+                d.ctrl[idx.hand_act] = qpos[idx.hand_qpos]
             mujoco.mj_forward(m, d)
             if goal is not None:
                 self.sim.goal[0] = np.asarray(goal, dtype=np.float64)
@@ -573,9 +672,12 @@ class SimRig:
                 q = self._joint_positions()
                 self.robot.reanchor(q)
 
-    def _joint_positions(self) -> np.ndarray:
+    def _joint_positions(self, robot: int | None = None) -> np.ndarray:
+        """(23,) joints of robot `robot` (0: the only or the right one, 1: the left), or every
+        robot's (23 or 46,) with None."""
         s = self.data.sensordata
-        return np.concatenate([s[self._arm_q], s[self._hand_q]])
+        pairs = self._joint_sensors if robot is None else [self._joint_sensors[robot]]
+        return np.concatenate([s[j] for pair in pairs for j in pair])
 
     @property
     def state_time(self) -> float:
@@ -652,9 +754,10 @@ class SimRig:
 class SimJointDriver(JointDriver):
     """The rig's actuators and joint sensors: targets go to `ctrl`, readings from sensors."""
 
-    def __init__(self, rig: SimRig):
+    def __init__(self, rig: SimRig, robot: int = 0):
         self.rig = rig
-        idx = rig.task.robot
+        self.robot = robot  # which of the rig's robots (a two-robot rig: 0 right, 1 left)
+        idx = rig._indices[robot]
         self._act = np.concatenate([idx.arm_act, idx.hand_act])
 
     def connect(self) -> None:
@@ -670,7 +773,7 @@ class SimJointDriver(JointDriver):
             rig.advance()
             # Sensors are computed in the forward pass, one physics step before the state.
             t = rig.state_time - (rig.dt if rig._steps and not rig._frozen else 0.0)
-            return JointState(rig._joint_positions(), t)
+            return JointState(rig._joint_positions(self.robot), t)
 
     def write(self, targets: np.ndarray) -> None:
         rig = self.rig

@@ -27,13 +27,14 @@ from pipeline.deploy.loop import (
 )
 from pipeline.deploy.recorder import BagRecorder, format_timing, timing_stats, write_json
 from pipeline.deploy.replay import ReplaySource, load_episode, prepare_rig, replay_report
-from pipeline.deploy.robot import JOINT_DIM, SimRig, SimRigConfig
+from pipeline.deploy.robot import SimRig, SimRigConfig
 from pipeline.deploy.safety import SafetyConfig
 from pipeline.distill.student import ObservationHistory, Student, latest_student, load_student
 from pipeline.interrupt import Interrupted, StopRequests
 from pipeline.perception.masks import SimMask, target_geom_ids
 from pipeline.perception.pointcloud import PointCloudBuilder
 from pipeline.sim.tasks import DEFAULT_TASK, Task, get_task_class, make_task
+from pipeline.sim.tasks.bimanual import BimanualTask
 from pipeline.sim.tasks.hand_arm import HandArmTask
 from pipeline.teacher.checkpoint import CheckpointError
 
@@ -140,10 +141,10 @@ def _student_source(cfg: DeployConfig, task: Task) -> tuple[PolicySource, Path, 
             f"{meta['task']} or another --student"
         )
     c = student.cfg
-    if c.proprio_dim != JOINT_DIM or c.action_dim != task.action_dim:
+    if c.proprio_dim != task.proprio_dim or c.action_dim != task.action_dim:
         raise CheckpointError(
             f"{path} maps {c.proprio_dim} joints to {c.action_dim} actions; the xArm + LEAP rig "
-            f"on {task.name!r} needs {JOINT_DIM} -> {task.action_dim}"
+            f"on {task.name!r} needs {task.proprio_dim} -> {task.action_dim}"
         )
     return PolicySource(student), path, c.history
 
@@ -172,14 +173,13 @@ def _deploy(
         name = cfg.task or _implied_task(cfg)
         get_task_class(name)
         task = make_task(name)
-    if not isinstance(task, HandArmTask):
-        from pipeline.sim.tasks.bimanual import BimanualTask
-
-        if isinstance(task, BimanualTask):
+    if isinstance(task, BimanualTask):
+        if not cfg.dry_run:
             raise ValueError(
-                f"deploy drives one xArm + LEAP hand; {task.name!r} needs two, and the two-arm "
-                "rig is not built yet (teacher, collect and distill take the task)"
+                f"{task.name!r} needs two xArm + LEAP robots: the hardware adapters drive one "
+                "(run it on the simulated two-arm rig with --dry-run)"
             )
+    elif not isinstance(task, HandArmTask):
         raise ValueError(
             f"deploy drives the xArm + LEAP hand; task {task.name!r} has no such robot"
         )

@@ -2,6 +2,7 @@
 reward, and Board Lifting shown solvable by a scripted squeeze-and-lift."""
 
 import json
+import time
 
 import mujoco
 import numpy as np
@@ -109,16 +110,77 @@ def test_the_reward_pays_gated_rises_of_the_running_maximum_only():
     assert float(sim.reward_state.progress_max[0]) == pytest.approx(0.20, abs=0.01)
 
 
-def test_deploy_refuses_a_two_robot_task_with_a_clear_error(tmp_path):
+def test_the_two_arm_rig_drives_each_arm_through_its_own_controller_and_safety(task):
+    """The dry-run rig of a two-robot task: 46 joints, 44-d actions split between the arms
+    (each half moves its own arm only), each arm's safety layer in its own base frame."""
+    from pipeline.deploy.robot import BimanualRobot, SimRig
+
+    rig = SimRig(task)
+    robot = rig.robot
+    assert isinstance(robot, BimanualRobot)
+    assert robot.action_dim == 44 and len(robot.joint_names) == 46
+    assert robot.joint_names[0].startswith("r_") and robot.joint_names[23].startswith("l_")
+    with rig:
+        q0 = robot.joint_state().positions.copy()
+        assert q0.shape == (46,)
+        a = np.zeros(44)
+        a[2] = 1.0  # the right flange up
+        for _ in range(5):
+            sent = robot.send_action(a)
+            time.sleep(0.1)
+        assert sent.shape == (44,)
+        q1 = robot.joint_state().positions
+        assert np.abs(q1[:7] - q0[:7]).max() > 0.02  # the right arm moved
+        assert np.abs(q1[23:30] - q0[23:30]).max() < 0.01  # the left one held
+        cmd = robot.last_command
+        assert cmd.targets.shape == (46,) and cmd.action.shape == (44,)
+        # Each arm's flange, in its own base frame, inside the default workspace box: the
+        # safety layer changed nothing.
+        assert not cmd.limited, cmd.limited
+        with pytest.raises(ValueError, match="44"):
+            robot.send_action(np.zeros(22))
+    pos = rig.robot.parts[1].converter.flange_position(task._start_q["l"])
+    assert abs(pos[1]) < 0.15  # base frame: the left flange is near its own base's x axis
+
+
+def test_deploy_runs_a_two_robot_task_on_the_dry_run_rig_only(tmp_path):
+    from pipeline.deploy.replay import RecordedEpisode
     from pipeline.deploy.run import DeployConfig, run_deploy
 
+    task = make_task("board_lifting")
     with pytest.raises(ValueError, match="needs two"):
-        run_deploy(
-            DeployConfig(dry_run=True, out=tmp_path, max_steps=2), task=make_task("board_lifting")
-        )
+        run_deploy(DeployConfig(hardware=tmp_path / "rig.yaml", out=tmp_path / "x"), task=task)
+    # An open-loop replay of a scripted squeeze-and-lift, recorded from the batched simulation.
+    sim = BatchedSim(task, num_envs=1, seed=0, threads=1)
+    sim.reset()
+    policy = SqueezeAndLift(sim)
+    acts, qpos, qvel = [], [sim.datas[0].qpos.copy()], [sim.datas[0].qvel.copy()]
+    for _ in range(40):
+        a = policy()
+        sim.step(a)
+        acts.append(a[0].numpy())
+        qpos.append(sim.datas[0].qpos.copy())
+        qvel.append(sim.datas[0].qvel.copy())
+    acts.append(np.zeros(44, dtype=np.float32))
+    episode = RecordedEpisode(np.array(acts), np.array(qpos), np.array(qvel))
+    from pipeline.deploy.replay import ReplaySource, prepare_rig, replay_report
+    from pipeline.deploy.robot import SimRig
+
+    rig = SimRig(task)
+    with rig:
+        prepare_rig(rig, episode)
+        src = ReplaySource(episode)
+        t0 = time.monotonic()
+        for k in range(len(episode) - 1):
+            rig.robot.send_action(src.act(k, None, None))
+            time.sleep(max(0.0, t0 + 0.1 * (k + 1) - time.monotonic()))
+        report = replay_report(rig, episode)
+    # The board rose with the hands, and the rig followed the recorded joints.
+    assert report["object_moved_m"] > 0.05
+    assert report["max_joint_error_rad"] < 0.2
 
 
-def test_teacher_collect_and_distill_take_the_two_robot_task(tmp_path):
+def test_every_stage_takes_the_two_robot_task(tmp_path):
     from pipeline.cli import main
     from pipeline.distill.collect import CollectConfig, run_collect
     from pipeline.distill.student import load_student
@@ -152,3 +214,13 @@ def test_teacher_collect_and_distill_take_the_two_robot_task(tmp_path):
     student, meta = load_student(students / "student.safetensors")
     assert meta["task"] == "board_lifting"
     assert (student.cfg.proprio_dim, student.cfg.action_dim) == (46, 44)
+    # ... and deploy: the student on the two-arm dry-run rig, then a collected episode replayed.
+    main(
+        [
+            "deploy", "--dry-run", "--student", str(students / "student.safetensors"),
+            "--max-steps", "5", "--out", str(tmp_path / "deploy"),
+        ]
+    )  # fmt: skip
+    timing = json.loads((tmp_path / "deploy" / "timing.json").read_text())
+    assert timing["timing"]["ticks"] == 5
+    main(["deploy", "--dry-run", "--replay", str(data), "--out", str(tmp_path / "replay")])

@@ -87,6 +87,20 @@ class BimanualController:
         return self.ctrl
 
 
+class ArmView:
+    """One robot of a two-robot task with what the deploy action path reads from a single-arm
+    task: the model, the robot's index and names, and its own `ArmHandController`."""
+
+    def __init__(self, task: BimanualTask, side: str):
+        self.model = task.model
+        self.robot = task.robots[side]
+        self.arm_names, self.hand_names = task.names[side]
+        self.action_cfg = task.cfg.action
+
+    def make_controller(self, model: mujoco.MjModel, n: int) -> ArmHandController:
+        return ArmHandController(model, self.robot, n, self.action_cfg)
+
+
 @dataclass(frozen=True)
 class BimanualConfig(TaskConfig):
     """Two robots (our frame: the bases at y = -/+ base_offset, facing +x)."""
@@ -175,6 +189,10 @@ class BimanualTask(Task):
     def keypoint_hand(self) -> np.ndarray:
         """(L,) 0 for the right hand's keypoints, 1 for the left's."""
         return np.asarray(self.keypoint_fingers()) // 4
+
+    def arm_view(self, side: str) -> ArmView:
+        """Robot `side` ("r" or "l") seen as a single-arm task by the deploy action path."""
+        return ArmView(self, side)
 
     def make_controller(self, model: mujoco.MjModel, n: int) -> BimanualController:
         return BimanualController(model, (self.robots["r"], self.robots["l"]), n, self.cfg.action)
