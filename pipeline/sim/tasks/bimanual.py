@@ -47,6 +47,7 @@ from pipeline.sim.robot import (
     base_spec,
 )
 from pipeline.sim.tasks.base import RewardState, Task, TaskConfig
+from pipeline.sim.tasks.hand_arm import robot_sensor_groups
 
 SIDES = ("r", "l")  # right robot first, everywhere (actions, proprio, keypoints)
 # Flange orientations (columns: flange axes in the world): fingers down (flange z = -z), the
@@ -214,26 +215,7 @@ class BimanualTask(Task):
     def sensor_groups(self) -> dict[str, list[tuple[str, str, str]]]:
         groups = super().sensor_groups()
         for s in SIDES:
-            arm, hand = self.names[s]
-            palm = ("XBODY", hand.root_body)
-            tips = [("XBODY", b) for b in hand.fingertip_bodies]
-            flange = ("SITE", arm.flange_site)
-            groups |= {
-                f"{s}_arm_q": [("JOINTPOS", "JOINT", j) for j in arm.joints],
-                f"{s}_hand_q": [("JOINTPOS", "JOINT", j) for j in hand.joints],
-                f"{s}_palm_pos": [("FRAMEPOS", *palm)],
-                f"{s}_palm_quat": [("FRAMEQUAT", *palm)],
-                f"{s}_palm_linvel": [("FRAMELINVEL", *palm)],
-                f"{s}_palm_angvel": [("FRAMEANGVEL", *palm)],
-                f"{s}_tip_pos": [("FRAMEPOS", *o) for o in tips],
-                f"{s}_tip_quat": [("FRAMEQUAT", *o) for o in tips],
-                f"{s}_tip_linvel": [("FRAMELINVEL", *o) for o in tips],
-                f"{s}_tip_angvel": [("FRAMEANGVEL", *o) for o in tips],
-                f"{s}_flange_pos": [("FRAMEPOS", *flange)],
-                f"{s}_flange_axes": [(f"FRAME{a}AXIS", *flange) for a in "XYZ"],
-                f"{s}_arm_joint_pos": [("FRAMEPOS", "XBODY", b) for b in arm.links],
-                f"{s}_arm_joint_axis": [("FRAMEZAXIS", "XBODY", b) for b in arm.links],
-            }
+            groups |= robot_sensor_groups(*self.names[s], prefix=f"{s}_")
         return groups
 
     def extra_read_shapes(self) -> dict[str, tuple[int, ...]]:

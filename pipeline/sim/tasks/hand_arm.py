@@ -22,7 +22,9 @@ from pipeline.sim.robot import (
     SCENE_BIT,
     XARM7_HOME,
     ArmConfig,
+    ArmNames,
     HandConfig,
+    HandNames,
     RobotIndex,
     add_robot,
     base_spec,
@@ -86,6 +88,35 @@ def add_open_box(
     }
     for name, (size, pos) in walls.items():
         spec.worldbody.add_geom(name=name, size=size, pos=pos, **wall_kw)
+
+
+def robot_sensor_groups(
+    arm: ArmNames, hand: HandNames, prefix: str = ""
+) -> dict[str, list[tuple[str, str, str]]]:
+    """One robot's per-step sensor reads (`Task.sensor_groups` entries), keys with `prefix`:
+    arm and hand joints, palm and fingertip poses and velocities, the flange pose, and the arm
+    joints' world anchors and axes (the flange Jacobian: each joint sits at its body's origin,
+    along its z axis, checked by the tasks)."""
+    palm = [("XBODY", hand.root_body)]
+    tips = [("XBODY", b) for b in hand.fingertip_bodies]
+    flange = ("SITE", arm.flange_site)
+    groups = {
+        "arm_q": [("JOINTPOS", "JOINT", j) for j in arm.joints],
+        "hand_q": [("JOINTPOS", "JOINT", j) for j in hand.joints],
+        "palm_pos": [("FRAMEPOS", *o) for o in palm],
+        "palm_quat": [("FRAMEQUAT", *o) for o in palm],
+        "palm_linvel": [("FRAMELINVEL", *o) for o in palm],
+        "palm_angvel": [("FRAMEANGVEL", *o) for o in palm],
+        "tip_pos": [("FRAMEPOS", *o) for o in tips],
+        "tip_quat": [("FRAMEQUAT", *o) for o in tips],
+        "tip_linvel": [("FRAMELINVEL", *o) for o in tips],
+        "tip_angvel": [("FRAMEANGVEL", *o) for o in tips],
+        "flange_pos": [("FRAMEPOS", *flange)],
+        "flange_axes": [(f"FRAME{a}AXIS", *flange) for a in "XYZ"],
+        "arm_joint_pos": [("FRAMEPOS", "XBODY", b) for b in arm.links],
+        "arm_joint_axis": [("FRAMEZAXIS", "XBODY", b) for b in arm.links],
+    }
+    return {f"{prefix}{k}": v for k, v in groups.items()}
 
 
 def shape_volume(shape: ObjectShape) -> float:
@@ -242,28 +273,7 @@ class HandArmTask(Task):
 
     # ----- reads ----------------------------------------------------------------------------
     def sensor_groups(self) -> dict[str, list[tuple[str, str, str]]]:
-        names, arm = self.hand_names, self.arm_names
-        palm = [("XBODY", names.root_body)]
-        tips = [("XBODY", b) for b in names.fingertip_bodies]
-        flange = ("SITE", arm.flange_site)
-        return super().sensor_groups() | {
-            "arm_q": [("JOINTPOS", "JOINT", j) for j in arm.joints],
-            "hand_q": [("JOINTPOS", "JOINT", j) for j in names.joints],
-            "palm_pos": [("FRAMEPOS", *o) for o in palm],
-            "palm_quat": [("FRAMEQUAT", *o) for o in palm],
-            "palm_linvel": [("FRAMELINVEL", *o) for o in palm],
-            "palm_angvel": [("FRAMEANGVEL", *o) for o in palm],
-            "tip_pos": [("FRAMEPOS", *o) for o in tips],
-            "tip_quat": [("FRAMEQUAT", *o) for o in tips],
-            "tip_linvel": [("FRAMELINVEL", *o) for o in tips],
-            "tip_angvel": [("FRAMEANGVEL", *o) for o in tips],
-            "flange_pos": [("FRAMEPOS", *flange)],
-            "flange_axes": [(f"FRAME{a}AXIS", *flange) for a in "XYZ"],
-            # The arm joints' world anchors and axes (the flange Jacobian): each joint sits at
-            # its body's origin, along its z axis (checked in `_resolve`).
-            "arm_joint_pos": [("FRAMEPOS", "XBODY", b) for b in arm.links],
-            "arm_joint_axis": [("FRAMEZAXIS", "XBODY", b) for b in arm.links],
-        }
+        return super().sensor_groups() | robot_sensor_groups(self.arm_names, self.hand_names)
 
     def extra_read_shapes(self) -> dict[str, tuple[int, ...]]:
         return {
