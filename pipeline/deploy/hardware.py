@@ -31,11 +31,19 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.deploy.robot import ARM_DIM, JOINT_DIM, ArmHandRobot, JointDriver, JointState
+from pipeline.deploy.robot import (
+    ARM_DIM,
+    JOINT_DIM,
+    ArmHandRobot,
+    BimanualRobot,
+    JointDriver,
+    JointState,
+)
 from pipeline.deploy.safety import SafetyConfig
 from pipeline.perception.calibration import CameraCalibration, default_rig
 from pipeline.perception.cameras import Camera, Frame
 from pipeline.perception.masks import ColorMask
+from pipeline.sim.tasks.bimanual import BimanualTask
 from pipeline.sim.tasks.hand_arm import HandArmTask
 
 HAND_DIM = JOINT_DIM - ARM_DIM
@@ -80,8 +88,8 @@ class XArmConfig:
     payload_kg: float | None = None
     payload_com_mm: tuple[float, float, float] | None = None
 
-    def payload(self) -> tuple[float, list[float]]:
-        """(mass kg, [x, y, z] mm) to send to the controller."""
+    def payload(self, side: str = "right") -> tuple[float, list[float]]:
+        """(mass kg, [x, y, z] mm) to send to the controller (`side`: the mounted hand's)."""
         if (self.payload_kg is None) != (self.payload_com_mm is None):
             raise ValueError("xarm: set payload_kg and payload_com_mm together, or neither")
         if self.payload_kg is not None and self.payload_com_mm is not None:
@@ -90,7 +98,7 @@ class XArmConfig:
             return float(self.payload_kg), [float(v) for v in self.payload_com_mm]
         from pipeline.sim.robot import hand_payload
 
-        mass, com = hand_payload()
+        mass, com = hand_payload(side=side)
         return mass, [float(v) * 1e3 for v in com]
 
 
@@ -132,6 +140,9 @@ class HardwareConfig:
     hand: LeapHandConfig = field(default_factory=LeapHandConfig)
     cameras: tuple[RealSenseConfig, ...] = ()
     rig: Path | None = None  # rig calibration file; None: data/rigs/two_d435.yaml
+    # The second robot of a two-robot task (`left: {xarm: {...}, hand: {...}}`): the left
+    # LEAP hand on its own xArm; `xarm` and `hand` above are then the right robot.
+    left: tuple[XArmConfig, LeapHandConfig] | None = None
     # The target's colour box for `perception.ColorMask` (OpenCV HSV), the real rig's mask.
     mask_hsv_low: tuple[int, int, int] = (0, 120, 70)
     mask_hsv_high: tuple[int, int, int] = (10, 255, 255)
@@ -157,19 +168,29 @@ class HardwareConfig:
 
     @staticmethod
     def _from_dict(raw: dict, path: Path) -> HardwareConfig:
-        known = {"xarm", "hand", "cameras", "rig", "mask_hsv_low", "mask_hsv_high"}
+        known = {"xarm", "hand", "cameras", "rig", "mask_hsv_low", "mask_hsv_high", "left"}
         unknown = set(raw) - known
         if unknown:
             raise ValueError(f"{path}: unknown keys {sorted(unknown)}; known: {sorted(known)}")
-        hand = dict(raw.get("hand") or {})
-        if "ids" in hand:
-            hand["ids"] = tuple(hand["ids"])
+
+        def hand_cfg(raw_hand) -> LeapHandConfig:
+            hand = dict(raw_hand or {})
+            if "ids" in hand:
+                hand["ids"] = tuple(hand["ids"])
+            return LeapHandConfig(**hand)
+
+        left = raw.get("left")
+        if left is not None:
+            if not isinstance(left, dict) or set(left) - {"xarm", "hand"}:
+                raise ValueError(f"{path}: 'left' holds the second robot's 'xarm' and 'hand'")
+            left = (XArmConfig(**(left.get("xarm") or {})), hand_cfg(left.get("hand")))
         cams = tuple(RealSenseConfig(**c) for c in raw.get("cameras") or ())
         if not cams:
             raise ValueError(f"{path}: list the RealSense cameras under 'cameras'")
         return HardwareConfig(
             xarm=XArmConfig(**(raw.get("xarm") or {})),
-            hand=LeapHandConfig(**hand),
+            hand=hand_cfg(raw.get("hand")),
+            left=left,
             cameras=cams,
             rig=None if raw.get("rig") is None else Path(raw["rig"]),
             mask_hsv_low=tuple(raw.get("mask_hsv_low", (0, 120, 70))),
@@ -183,9 +204,10 @@ class HardwareConfig:
 class XArmArm:
     """The xArm7's 7 joints over the xArm Python SDK (servo mode, radians)."""
 
-    def __init__(self, cfg: XArmConfig, sdk: ModuleType | None = None):
+    def __init__(self, cfg: XArmConfig, sdk: ModuleType | None = None, hand_side: str = "right"):
         self.cfg = cfg
         self._sdk = sdk
+        self.hand_side = hand_side  # the mounted LEAP hand (its payload)
         self.api: Any = None
 
     def _check(self, code: int, what: str) -> None:
@@ -199,7 +221,7 @@ class XArmArm:
         if not getattr(api, "connected", True):
             raise HardwareError(f"no xArm controller answers at {self.cfg.ip}")
         api.clean_error()
-        mass, com_mm = self.cfg.payload()
+        mass, com_mm = self.cfg.payload(self.hand_side)
         self._check(api.set_tcp_load(mass, com_mm), "set_tcp_load")
         self._check(api.motion_enable(enable=True), "motion_enable")
         self._check(api.set_mode(self.cfg.servo_mode), "set_mode")
@@ -478,7 +500,7 @@ class HardwareRig:
     def __init__(
         self,
         cfg: HardwareConfig,
-        task: HandArmTask,
+        task: HandArmTask | BimanualTask,
         safety: SafetyConfig | None = None,
         sdks: dict[str, ModuleType] | None = None,
     ):
@@ -493,11 +515,26 @@ class HardwareRig:
             RealSenseCamera(c, self.calibration.camera(c.name), sdks.get("pyrealsense2"))
             for c in cfg.cameras
         ]
-        driver = HardwareJointDriver(
-            XArmArm(cfg.xarm, sdks.get("xarm.wrapper")),
-            LeapHand(cfg.hand, sdks.get("dynamixel_sdk")),
-        )
-        self.robot = ArmHandRobot(driver, task, safety)
+
+        def driver(arm: XArmConfig, hand: LeapHandConfig, side: str) -> HardwareJointDriver:
+            return HardwareJointDriver(
+                XArmArm(arm, sdks.get("xarm.wrapper"), hand_side=side),
+                LeapHand(hand, sdks.get("dynamixel_sdk")),
+            )
+
+        self.robot: ArmHandRobot | BimanualRobot
+        if isinstance(task, BimanualTask):
+            if cfg.left is None:
+                raise ValueError(
+                    f"{task.name!r} needs two robots: describe the left one under 'left' "
+                    "(its 'xarm' and 'hand') in the hardware file"
+                )
+            self.robot = BimanualRobot(
+                ArmHandRobot(driver(cfg.xarm, cfg.hand, "right"), task.arm_view("r"), safety),
+                ArmHandRobot(driver(*cfg.left, "left"), task.arm_view("l"), safety),
+            )
+        else:
+            self.robot = ArmHandRobot(driver(cfg.xarm, cfg.hand, "right"), task, safety)
         self.mask = ColorMask(cfg.mask_hsv_low, cfg.mask_hsv_high)
 
     def outcome(self) -> None:

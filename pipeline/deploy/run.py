@@ -173,13 +173,7 @@ def _deploy(
         name = cfg.task or _implied_task(cfg)
         get_task_class(name)
         task = make_task(name)
-    if isinstance(task, BimanualTask):
-        if not cfg.dry_run:
-            raise ValueError(
-                f"{task.name!r} needs two xArm + LEAP robots: the hardware adapters drive one "
-                "(run it on the simulated two-arm rig with --dry-run)"
-            )
-    elif not isinstance(task, HandArmTask):
+    if not isinstance(task, HandArmTask | BimanualTask):
         raise ValueError(
             f"deploy drives the xArm + LEAP hand; task {task.name!r} has no such robot"
         )
@@ -210,6 +204,11 @@ def _deploy(
     )
     # The hardware file is checked before any folder is made or device touched.
     hardware = None if cfg.hardware is None else HardwareConfig.from_yaml(cfg.hardware)
+    if hardware is not None and isinstance(task, BimanualTask) and hardware.left is None:
+        raise ValueError(
+            f"{task.name!r} needs two robots: describe the left one under 'left' (its 'xarm' "
+            f"and 'hand') in {cfg.hardware}"
+        )
     out = cfg.out_dir()
     with output_folder(out):  # checked writable first; removed again if the run fails empty
         result, recorder, replay, loop_cfg, bag, stop_signal = _run_loop(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pipeline  # noqa: F401  (first: sets OpenMP env vars before anything loads torch)
 
 # isort: split
+import dataclasses
 import math
 import sys
 import time
@@ -417,3 +418,40 @@ def test_deploy_runs_on_the_fake_hardware(tmp_path, monkeypatch):
     summary = run_deploy(cfg)
     assert summary["outcome"] is None and summary["mode"] == "student"
     assert summary["timing"]["ticks"] == 4 and summary["timing"]["sent"] >= 1
+
+
+def test_a_two_robot_task_drives_two_fake_xarms_and_hands(tmp_path):
+    """`left:` in the hardware file is the second robot: a two-robot task's 44-d action goes
+    to both arms (each its own controller and safety layer), the left xArm is told the mirrored
+    hand's payload."""
+    path = tmp_path / "two.yaml"
+    path.write_text(
+        "xarm: {ip: 10.0.0.2}\n"
+        "hand: {port: /dev/fake0}\n"
+        "left: {xarm: {ip: 10.0.0.3}, hand: {port: /dev/fake1}}\n"
+        "cameras: [{name: front_left, serial: '111'}]\n"
+    )
+    cfg = HardwareConfig.from_yaml(path)
+    assert cfg.left is not None and cfg.left[0].ip == "10.0.0.3"
+    sdks = {"xarm.wrapper": fake_xarm_sdk(), "dynamixel_sdk": fake_dynamixel_sdk()}
+    rig = HardwareRig(dataclasses.replace(cfg, cameras=()), make_task("board_lifting"), sdks=sdks)
+    rig.start()
+    try:
+        robot = rig.robot
+        assert robot.action_dim == 44 and robot.joint_state().positions.shape == (46,)
+        a = np.zeros(44)
+        a[2] = 1.0  # the right arm up; the left one holds
+        robot.send_action(a)
+        right, left = sdks["xarm.wrapper"].XArmAPI.instances[-2:]
+        assert (right.port, left.port) == ("10.0.0.2", "10.0.0.3")
+        sent_r, sent_l = (np.array(x.calls[-1][1]) for x in (right, left))
+        cmd = robot.last_command
+        np.testing.assert_allclose(sent_r, cmd.targets[:7])
+        np.testing.assert_allclose(sent_l, cmd.targets[23:30])
+        assert np.abs(sent_r - START_Q).max() > 1e-3
+        load_r = next(c for c in right.calls if c[0] == "set_tcp_load")
+        load_l = next(c for c in left.calls if c[0] == "set_tcp_load")
+        assert load_r[1] == pytest.approx(load_l[1])
+        assert load_r[2][1] == pytest.approx(-load_l[2][1], abs=1e-6)  # mirrored across y
+    finally:
+        rig.stop()

@@ -143,13 +143,22 @@ def test_the_two_arm_rig_drives_each_arm_through_its_own_controller_and_safety(t
     assert abs(pos[1]) < 0.15  # base frame: the left flange is near its own base's x axis
 
 
-def test_deploy_runs_a_two_robot_task_on_the_dry_run_rig_only(tmp_path):
+def test_a_two_robot_replay_on_the_dry_run_rig_and_hardware_needing_both_robots(tmp_path):
     from pipeline.deploy.replay import RecordedEpisode
     from pipeline.deploy.run import DeployConfig, run_deploy
 
     task = make_task("board_lifting")
-    with pytest.raises(ValueError, match="needs two"):
-        run_deploy(DeployConfig(hardware=tmp_path / "rig.yaml", out=tmp_path / "x"), task=task)
+    one = tmp_path / "one_robot.yaml"
+    one.write_text("xarm: {ip: 10.0.0.2}\ncameras: [{name: front_left, serial: '1'}]\n")
+    from pipeline.distill.student import Student, StudentConfig, save_student
+
+    student = tmp_path / "student.safetensors"
+    save_student(
+        student, Student(StudentConfig(proprio_dim=46, action_dim=44)), {"task": "board_lifting"}
+    )
+    with pytest.raises(ValueError, match="needs two robots"):
+        run_deploy(DeployConfig(hardware=one, student=student, out=tmp_path / "x"), task=task)
+    assert not (tmp_path / "x").exists()
     # An open-loop replay of a scripted squeeze-and-lift, recorded from the batched simulation.
     sim = BatchedSim(task, num_envs=1, seed=0, threads=1)
     sim.reset()
