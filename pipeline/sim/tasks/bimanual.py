@@ -27,7 +27,6 @@ facing each other.
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass, field
 
 import mujoco
@@ -171,7 +170,6 @@ class BimanualTask(Task):
             if np.linalg.norm(err[:3]) > 1e-3 or np.linalg.norm(err[3:]) > 1e-2:
                 raise ValueError(f"{self.name}: the {s} start {pos} is not reachable")
             self._start_q[s] = q
-        self._lock = threading.Lock()
 
     def keypoint_site_names(self) -> list[str]:
         return [k for s in SIDES for k in self.names[s][1].keypoint_sites]

@@ -30,7 +30,6 @@ palm is the hand's own); the gate read for diagnostics is any keypoint or palm c
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass, field
 
 import mujoco
@@ -112,7 +111,7 @@ class InHandConfig(HandArmConfig):
     goal: str = "random"  # "random" (uniform over orientations) or "z" (about the vertical)
     control_hz: float = 10.0
     episode_steps: int = 400  # 40 s, as published (600 steps at 15 Hz)
-    flange_pos: tuple[float, float, float] = (0.30, 0.0, 0.35)  # the arm's fixed flange position
+    start_pos: tuple[float, float, float] = (0.30, 0.0, 0.35)  # the flange, held there (m)
     hand: HandConfig = field(default_factory=lambda: HandConfig(self_collision=True))
     hand_scale: float = 0.1  # rad of hand joint-target change per unit action per step
     object_friction: float = 1.0
@@ -206,7 +205,6 @@ class InHandReorientation(HandArmTask):
 
     def __init__(self, cfg: InHandConfig | None = None):
         super().__init__(cfg)
-        self._settle_lock = threading.Lock()
         self._start_state = self._settle()
 
     # ----- scene --------------------------------------------------------------------------
@@ -225,7 +223,7 @@ class InHandReorientation(HandArmTask):
 
     def start_pose(self, model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
         rot = PALM_UP if self.cfg.facing == "up" else PALM_DOWN
-        return np.array(self.cfg.flange_pos, dtype=float), rot
+        return np.array(self.cfg.start_pos, dtype=float), rot
 
     def contact_group_geoms(self, model: mujoco.MjModel) -> dict[str, list[str]]:
         palm = self.robot.palm_body
