@@ -292,7 +292,8 @@ def curve_band(runs: list[Run]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
             continue
         s, v = np.array([e[0] for e in r.evals]), np.array([e[1] for e in r.evals])
         idx = np.searchsorted(s, grid, side="right") - 1
-        end = r.total_steps if r.finished else s[-1]
+        # (A run's last evaluation can land past its budget: it ends on a whole iteration.)
+        end = max(r.total_steps, int(s[-1])) if r.finished else s[-1]
         ok = (idx >= 0) & (grid <= end)
         vals[i, ok] = v[idx[ok]]
     count = np.sum(~np.isnan(vals), axis=0)

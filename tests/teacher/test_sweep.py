@@ -110,3 +110,17 @@ def test_report_gives_the_exact_figures(tmp_path):
     assert (tmp_path / "report.tex").read_text().startswith(r"\begin{tabular}")
     assert (tmp_path / "curves_box_push.png").stat().st_size > 1000
     assert rep["runs"] == 4
+
+
+def test_a_finished_runs_last_evaluation_past_its_budget_is_on_the_curve(tmp_path):
+    """Runs end on whole iterations, so the final evaluation can land a little past the
+    nominal budget: the curve keeps it (it is the run's last word)."""
+    from pipeline.teacher.report import Run
+
+    run = Run(
+        dir=tmp_path, variant="", task="t", method="m", seed=0, total_steps=1000,
+        evals=[(0, 0.1), (500, 0.2), (1024, 0.6)], finished=True, steps=1024,
+    )  # fmt: skip
+    steps, mean, _, count = curve_band([run])
+    assert list(steps) == [0, 500, 1000, 1024]
+    assert list(mean) == pytest.approx([0.1, 0.2, 0.2, 0.6]) and list(count) == [1, 1, 1, 1]
