@@ -403,10 +403,11 @@ class TeacherRun:
                 tally["ep_return"][done] = 0.0
             tally["steps"] += 1
             tally["unstable"] += res.info["unstable_resets"]
-            # The task's raw reward terms (in-hand: the rotation error), per copy-step.
+            # The task's raw reward terms (in-hand: the rotation error), per copy-step: summed
+            # as tensors, turned into floats once per iteration (at the log).
             tt = tally["task_terms"]
             for k, v in res.reward_terms.items():
-                tt[k] = tt.get(k, 0.0) + float(v.float().mean())
+                tt[k] = tt.get(k, 0.0) + v.float().mean()
             obs = res.privileged
         buf = ppo.buffer  # the rollout's observations, actions (as sent: clamped) and dones
         bonus, terms = self.bonus.compute_rollout(
@@ -501,7 +502,7 @@ class TeacherRun:
                     # Copies reset for unstable physics, per copy-step (see BatchedSim).
                     "sim/unstable_rate": tally["unstable"] / (steps * cfg.num_envs),
                     **{f"bonus/{k}": v / steps for k, v in tally["terms"].items()},
-                    **{f"task/{k}": v / steps for k, v in tally["task_terms"].items()},
+                    **{f"task/{k}": float(v) / steps for k, v in tally["task_terms"].items()},
                     "steps_per_s": per_iter / (t2 - t0),
                     "rollout_s": t1 - t0,
                     "update_s": t2 - t1,

@@ -163,6 +163,7 @@ class BimanualTask(Task):
     def _resolve(self, model: mujoco.MjModel) -> None:
         self.robots = {s: RobotIndex.build(model, *self.names[s]) for s in SIDES}
         super()._resolve(model)
+        self._right_kp = torch.as_tensor(self.keypoint_hand() == 0)
         self._start_q = {}
         for s, (pos, rot) in self.start_poses().items():
             ik = DiffIK(model, self.robots[s], self.cfg.ik)
@@ -279,8 +280,8 @@ class BimanualTask(Task):
     def hands_touch(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
         """(N,) bool: a keypoint of each hand touches the object."""
         touch = r["kp_force"] > self.cfg.contact_force  # (N, L)
-        hand = torch.as_tensor(self.keypoint_hand())
-        return touch[:, hand == 0].any(dim=1) & touch[:, hand == 1].any(dim=1)
+        right = self._right_kp  # (L,) bool, made once in `_resolve`
+        return touch[:, right].any(dim=1) & touch[:, ~right].any(dim=1)
 
     def progress(self, r: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """(N,) progress phi and (N,) its distance to the goal (the indicator's quantity)."""
