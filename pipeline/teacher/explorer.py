@@ -164,11 +164,16 @@ class Bonus(torch.nn.Module):
     compute_rollout(explores, dones, obs, actions) -> (reward (T, N), terms {name: (T, N)})
     for the T steps of a rollout, in order, with the same result as T calls of `compute`
     (the default makes those calls; a bonus may batch them);
-    update() -> diagnostics, once per PPO iteration (train its networks).
+    update() -> diagnostics, once per PPO iteration (train its networks);
+    rollout_groups() -> (T, N) integer group of each transition of the last rollout (its
+    object-state cluster), or None, for PPO's per-group advantage normalisation.
     """
 
     def compute(self, explore, done, obs=None, action=None):
         raise NotImplementedError
+
+    def rollout_groups(self) -> torch.Tensor | None:
+        return None
 
     def update(self) -> dict[str, float]:
         return {}
@@ -638,7 +643,12 @@ class ContactExplorer(Bonus):
         stats = self._stats
         stats.setdefault("finger_contact", []).extend(contact.float().reshape(t_len, n, f).mean(1))
         stats.setdefault("clusters", []).append(s)
+        self._groups = s.reshape(t_len, n)
         return reward.reshape(t_len, n), {k2: v.reshape(t_len, n) for k2, v in terms.items()}
+
+    def rollout_groups(self) -> torch.Tensor | None:
+        """The state cluster of every transition of the last `compute_rollout`."""
+        return getattr(self, "_groups", None)
 
     def _shaped(self, best: str, score_f: torch.Tensor, rows, s) -> torch.Tensor:
         """(N,) progress reward [S - S_max]_+ of per-finger scores (N, F) (each already / F),

@@ -46,6 +46,14 @@ class PPOConfig:
     # state the policy has not solved keeps exploring while a solved one becomes deterministic.
     # None: the task's (`Task.ppo_std`).
     std: Literal["shared", "state"] | None = None
+    # Advantage normalisation: over each minibatch ("batch", the usual), or over the rollout
+    # per group of transitions ("group": the bonus's object-state cluster of each step, where
+    # it has one), so that a state the policy has already solved, with its large returns,
+    # does not shrink the signal of one it has not (Box Push: one start's advantages are 8x
+    # the other's once it is solved). Groups smaller than `group_min` use the whole
+    # rollout's statistics. None: the task's (`Task.ppo_adv_norm`).
+    adv_norm: Literal["batch", "group"] | None = None
+    group_min: int = 64
     bootstrap_truncated: bool = True  # time-limit ends pay gamma * V(s) instead of zero
 
 
@@ -172,6 +180,20 @@ def gae(rewards, values, dones, last_value, gamma: float, lam: float):
     return adv, adv + values
 
 
+def normalise_by_group(adv: torch.Tensor, groups: torch.Tensor, min_size: int) -> torch.Tensor:
+    """(B,) advantages standardised within each group of `groups` (B,) ints; groups of fewer
+    than `min_size` members take the statistics of all B."""
+    ids, inv, counts = torch.unique(groups, return_inverse=True, return_counts=True)
+    n = counts.to(adv.dtype)
+    mean = torch.zeros(len(ids), dtype=adv.dtype).index_add_(0, inv, adv) / n
+    sq = torch.zeros(len(ids), dtype=adv.dtype).index_add_(0, inv, (adv - mean[inv]) ** 2)
+    std = torch.sqrt(sq / (n - 1).clamp(min=1))
+    small = counts < max(min_size, 2)
+    mean = torch.where(small, adv.mean(), mean)
+    std = torch.where(small, adv.std(), std)
+    return (adv - mean[inv]) / (std[inv] + 1e-8)
+
+
 class PPO:
     """The learner: owns the actor-critic, its optimiser and the adaptive learning rate."""
 
@@ -181,6 +203,8 @@ class PPO:
             cfg = dataclasses.replace(cfg, entropy_coef=0.0)
         if cfg.std is None:
             cfg = dataclasses.replace(cfg, std="shared")
+        if cfg.adv_norm is None:
+            cfg = dataclasses.replace(cfg, adv_norm="batch")
         self.cfg = cfg
         self.model = ActorCritic(obs_dim, action_dim, cfg)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
@@ -200,8 +224,11 @@ class PPO:
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.model.denorm_value(self.model(obs)[1])
 
-    def update(self, last_obs: torch.Tensor) -> dict[str, float]:
-        """One PPO update on the full buffer; clears it. Returns the losses and statistics."""
+    def update(self, last_obs: torch.Tensor, groups: torch.Tensor | None = None) -> dict[str, float]:
+        """One PPO update on the full buffer; clears it. Returns the losses and statistics.
+
+        `groups` (T, N) integer group of every transition (the bonus's state cluster), used
+        by `adv_norm="group"`; without it advantages are normalised per minibatch."""
         cfg, m, buf = self.cfg, self.model, self.buffer
         adv, ret = gae(
             buf.rewards, buf.values, buf.dones, self.value(last_obs), cfg.gamma, cfg.gae_lambda
@@ -216,6 +243,9 @@ class PPO:
         old_mu = buf.mu.reshape(-1, m.action_dim)
         old_log_std = buf.log_std.reshape(-1, m.action_dim)
         adv = adv.reshape(-1)
+        by_group = cfg.adv_norm == "group" and groups is not None
+        if by_group:
+            adv = normalise_by_group(adv, groups.reshape(-1), cfg.group_min)
         total = obs.shape[0]
         mb = max(1, total // cfg.minibatches)
         stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "kl": 0.0, "clip_frac": 0.0}
@@ -226,7 +256,8 @@ class PPO:
             for start in range(0, total, mb):
                 idx = perm[start : start + mb]
                 a = adv[idx]
-                a = (a - a.mean()) / (a.std() + 1e-8)
+                if not by_group:
+                    a = (a - a.mean()) / (a.std() + 1e-8)
                 mu, log_std, v = m.forward_all(obs[idx])
                 logp = m.log_prob(mu, log_std, actions[idx])
                 ratio = torch.exp(logp - old_logp[idx])

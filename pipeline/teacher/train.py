@@ -254,7 +254,11 @@ class TeacherRun:
 
         task_cls = get_task_class(cfg.task)  # clear error on a wrong task name before any work
         # PPO settings left open are the task's (recorded resolved in config.json).
-        task_ppo = {"entropy_coef": task_cls.ppo_entropy_coef, "std": task_cls.ppo_std}
+        task_ppo = {
+            "entropy_coef": task_cls.ppo_entropy_coef,
+            "std": task_cls.ppo_std,
+            "adv_norm": task_cls.ppo_adv_norm,
+        }
         unset = {k: v for k, v in task_ppo.items() if getattr(cfg.ppo, k) is None}
         if unset:
             cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, **unset))
@@ -483,8 +487,9 @@ class TeacherRun:
                 rec: dict[str, Any] = {}
                 t0 = time.perf_counter()
                 obs = self.rollout(obs, tally)
+                groups = self.bonus.rollout_groups()
                 t1 = time.perf_counter()
-                rec |= {f"ppo/{k}": v for k, v in self.ppo.update(obs).items()}
+                rec |= {f"ppo/{k}": v for k, v in self.ppo.update(obs, groups).items()}
                 rec |= {f"bonus_update/{k}": v for k, v in self.bonus.update().items()}
                 t2 = time.perf_counter()
                 self.step += per_iter

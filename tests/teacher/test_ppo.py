@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from pipeline.teacher.ppo import PPO, PPOConfig, gae
+from pipeline.teacher.ppo import PPO, PPOConfig, gae, normalise_by_group
 
 
 def test_gae_matches_a_hand_computed_case():
@@ -72,3 +72,38 @@ def test_policy_rejects_a_wrong_observation_size():
     ppo = PPO(4, 2, 8, PPOConfig(hidden=(16,)))
     with pytest.raises(ValueError, match="4"):
         ppo.model.act(torch.zeros(3, 5))
+
+
+def test_group_normalisation_standardises_each_group_and_pools_small_ones():
+    torch.manual_seed(0)
+    adv = torch.cat([torch.randn(300) * 100 + 40, torch.randn(200) * 0.5 - 1, torch.randn(6)])
+    groups = torch.cat([torch.full((300,), 3), torch.full((200,), 17), torch.full((6,), 5)])
+    z = normalise_by_group(adv, groups, min_size=64)
+    for sl in (slice(0, 300), slice(300, 500)):
+        assert abs(float(z[sl].mean())) < 1e-5 and float(z[sl].std()) == pytest.approx(1, abs=1e-4)
+    # The six-member group is standardised with the statistics of all 506.
+    assert torch.allclose(z[500:], (adv[500:] - adv.mean()) / (adv.std() + 1e-8), atol=1e-5)
+
+
+def test_group_normalisation_is_used_only_when_asked_for():
+    # "batch" ignores the groups (the update is bit-exact with the one without them); "group"
+    # changes the update when the groups' advantage scales differ.
+    def params_after(adv_norm: str, with_groups: bool) -> torch.Tensor:
+        torch.manual_seed(3)
+        n = 32
+        cfg = PPOConfig(hidden=(16,), rollout_steps=4, adv_norm=adv_norm)
+        ppo = PPO(3, 1, n, cfg)
+        big = torch.arange(n) % 2 == 0
+        for _ in range(cfg.rollout_steps):
+            obs = torch.randn(n, 3)
+            act, logp, value, mu, log_std = ppo.act(obs)
+            r = torch.where(big, 100.0, 1.0) * act[:, 0]
+            ppo.buffer.add(obs, act, logp, value, r, torch.zeros(n, dtype=torch.bool), mu, log_std)
+        groups = big.long().expand(cfg.rollout_steps, n) if with_groups else None
+        ppo.update(torch.randn(n, 3), groups)
+        return torch.cat([p.detach().flatten() for p in ppo.model.parameters()])
+
+    plain = params_after("batch", False)
+    assert torch.equal(params_after("batch", True), plain)
+    assert torch.equal(params_after("group", False), plain)  # no groups: the usual
+    assert not torch.allclose(params_after("group", True), plain)

@@ -263,3 +263,27 @@ def test_the_entropy_bonus_is_the_tasks_unless_given(tmp_path, monkeypatch):
     assert json.loads((run.dir / "config.json").read_text())["ppo"]["entropy_coef"] == 0.02
     given = dataclasses.replace(SMALL_PPO, entropy_coef=0.0)
     assert TeacherRun(tiny(tmp_path / "b", ppo=given)).ppo.cfg.entropy_coef == 0.0
+
+
+def test_per_group_advantages_take_the_explorers_clusters(tmp_path, monkeypatch):
+    import dataclasses
+
+    from pipeline.teacher.ppo import PPO
+
+    seen = []
+    update = PPO.update
+
+    def spy(self, last_obs, groups=None):
+        seen.append(groups)
+        return update(self, last_obs, groups)
+
+    monkeypatch.setattr(PPO, "update", spy)
+    ppo = dataclasses.replace(SMALL_PPO, adv_norm="group")
+    run = TeacherRun(tiny(tmp_path, ppo=ppo))
+    run.run()
+    assert json.loads((run.dir / "config.json").read_text())["ppo"]["adv_norm"] == "group"
+    n_clusters = run.bonus.num_clusters
+    for g in seen:  # (T, N) state clusters of the rollout's transitions
+        assert g.shape == (SMALL_PPO.rollout_steps, 4) and 0 <= int(g.min()) <= int(g.max())
+        assert int(g.max()) < n_clusters
+    assert TeacherRun(tiny(tmp_path / "b")).ppo.cfg.adv_norm == "batch"  # the task's default

@@ -216,6 +216,8 @@ class Task(ABC):
     ppo_entropy_coef: ClassVar[float] = 0.0
     # ... and its policy std, when `--ppo.std` is not given: "shared" or "state" (`PPOConfig`).
     ppo_std: ClassVar[str] = "shared"
+    # ... and its advantage normalisation, when `--ppo.adv-norm` is not given (`PPOConfig`).
+    ppo_adv_norm: ClassVar[str] = "batch"
 
     # Filled by subclasses in `build`.
     target_shape: ObjectShape
