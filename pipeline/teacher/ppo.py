@@ -224,7 +224,9 @@ class PPO:
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.model.denorm_value(self.model(obs)[1])
 
-    def update(self, last_obs: torch.Tensor, groups: torch.Tensor | None = None) -> dict[str, float]:
+    def update(
+        self, last_obs: torch.Tensor, groups: torch.Tensor | None = None
+    ) -> dict[str, float]:
         """One PPO update on the full buffer; clears it. Returns the losses and statistics.
 
         `groups` (T, N) integer group of every transition (the bonus's state cluster), used
