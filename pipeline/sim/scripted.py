@@ -2,7 +2,8 @@
 
 `approach_actions` brings a palmar keypoint onto the target's surface (the tests use it to check
 that contacts register with the paper's distance and force thresholds); `PressAndDrag` solves
-singulation and `HookAndLift` solves retrieval. None is a policy worth learning from.
+singulation and `HookAndLift` solves retrieval (and the others their tasks: `HandlePinch`,
+`SqueezeAndLift`, `LiftLid`). None is a policy worth learning from.
 """
 
 from __future__ import annotations
@@ -406,6 +407,107 @@ class SqueezeAndLift:
             acts[:, 22 * j : 22 * j + 3] = np.clip((target - pos) / a.pos_scale, -1, 1)
             for i in range(sim.num_envs):
                 err = mat_to_rotvec(self.rot[side] @ mat[i].T)
+                acts[i, 22 * j + 3 : 22 * j + 6] = np.clip(err / a.rot_scale, -1, 1)
+        self.k += 1
+        return torch.as_tensor(acts, dtype=torch.float32)
+
+
+def _turn_x(v: np.ndarray, angle: float) -> np.ndarray:
+    """Vector(s) or matrix columns `v` turned by `angle` about -x (the box's hinge axis)."""
+    c, s = np.cos(angle), np.sin(angle)
+    turn = np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
+    return turn @ v
+
+
+class LiftLid:
+    """A scripted box-opening solution: the left hand presses the base's +x ledge down, the
+    right hand's fingertips go under the lid's overhanging free edge and push it up along the
+    hinge's arc to the goal angle, then hold it there.
+
+    Phases by control step (every copy resets together): approach (both hands to their
+    stand-off points), slide in (the right fingertips under the overhang, the left ones onto
+    the ledge, pressing), lift (the fingertip target turns about the hinge to `angle`), hold.
+    Orientations stay at the start; the hands keep their joints.
+    """
+
+    def __init__(
+        self,
+        sim,
+        angle: float = 1.62,
+        approach_steps: int = 15,
+        slide_steps: int = 10,
+        lift_steps: int = 50,
+        press: float = 0.01,
+        push: float = -0.004,
+        clearance: float = 0.02,
+        lead: float = 0.15,
+    ):
+        from pipeline.sim.tasks.bimanual import SIDES, BoxOpening
+
+        if not isinstance(sim.task, BoxOpening):
+            raise ValueError(f"LiftLid needs the box-opening task, not {sim.task.name!r}")
+        self.sim, self.task, self.sides = sim, sim.task, SIDES
+        self.angle, self.press, self.push, self.clearance = angle, press, push, clearance
+        self.lead = lead
+        self.approach_steps, self.slide_steps, self.lift_steps = (
+            approach_steps,
+            slide_steps,
+            lift_steps,
+        )
+        self.rot = {s: rot for s, (_, rot) in self.task.start_poses().items()}
+        # Per side: the fingertip keypoints of the index, middle and ring fingers (their pads).
+        fingers, tip = np.asarray(self.task.keypoint_fingers()), self.task.keypoint_is_tip()
+        self.tips = {
+            s: np.flatnonzero(np.asarray(tip) & np.isin(fingers, [4 * j, 4 * j + 1, 4 * j + 2]))
+            for j, s in enumerate(SIDES)
+        }
+        self.k = 0
+
+    def _tip_targets(self, reads) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """Per side (N, 3) world target of the hand's fingertip pads this step, and the
+        right hand's (N,) lift angle: the ramp, but never more than `lead` ahead of the lid
+        (the pads stay under it when it lags)."""
+        task, cfg, k = self.task, self.task.cfg, self.k
+        base = reads["base_pos"].double().numpy()
+        axes = reads["base_axes"].double().numpy()  # rows: the base's axes in the world
+        bx, by, bz = cfg.base_size
+        n = base.shape[0]
+        # Left: above the +x ledge, then pressing on it.
+        ledge = bx / 2 - 0.05  # the ring finger clear of the lid, the index over the end
+        drop = 0.05 if k < self.approach_steps else -self.press
+        left = np.tile([ledge, 0.0, bz / 2 + 0.01 + drop], (n, 1))
+        # Right: the pads (palm up) under the overhang, pressing up on it, relative to the
+        # hinge in the base frame; first in front of the edge, then slid under and turned.
+        hinge = task.hinge_offset()
+        under = np.array([0.0, -by - self.clearance, self.push])
+        frac = (k - self.approach_steps - self.slide_steps) / self.lift_steps
+        ramp = float(np.clip(frac, 0.0, 1.0)) * self.angle
+        lid = task.lid_angle(reads).double().numpy()
+        angle = np.minimum(ramp, np.maximum(lid, 0.0) + self.lead)
+        if k < self.approach_steps:
+            right = np.tile(hinge + under + [0.0, -0.06, -0.01], (n, 1))
+            angle[:] = 0.0
+        else:
+            right = hinge + np.stack([_turn_x(under, a) for a in angle])
+        to_world = lambda p: base + (p[:, None, :] @ axes)[:, 0]  # noqa: E731 (per copy)
+        return {"r": to_world(right), "l": to_world(left)}, angle
+
+    def __call__(self) -> torch.Tensor:
+        sim, task = self.sim, self.task
+        a = task.cfg.action
+        reads = sim._obs["reads"]
+        targets, angle = self._tip_targets(reads)
+        acts = np.zeros((sim.num_envs, task.action_dim))
+        for j, side in enumerate(self.sides):
+            pos = reads[f"{side}_flange_pos"].double().numpy()
+            mat = np.swapaxes(reads[f"{side}_flange_axes"].double().numpy(), 1, 2)
+            tips = reads["kp_pos"].double().numpy()[:, self.tips[side]].mean(1)
+            goal = targets[side] + (pos - tips)  # the flange where the pads reach the target
+            acts[:, 22 * j : 22 * j + 3] = np.clip((goal - pos) / a.pos_scale, -1, 1)
+            for i in range(sim.num_envs):
+                # The right hand turns with the lid (its palm stays on the lid's underside).
+                rot = _turn_x(self.rot[side], angle[i]) if side == "r" else self.rot[side]
+                err = mat_to_rotvec(rot @ mat[i].T)
                 acts[i, 22 * j + 3 : 22 * j + 6] = np.clip(err / a.rot_scale, -1, 1)
         self.k += 1
         return torch.as_tensor(acts, dtype=torch.float32)

@@ -10,9 +10,14 @@ import pytest
 import torch
 
 from pipeline.sim.batch import BatchedSim
-from pipeline.sim.scripted import SqueezeAndLift
+from pipeline.sim.scripted import LiftLid, SqueezeAndLift
 from pipeline.sim.tasks import make_task
-from pipeline.sim.tasks.bimanual import BoardLiftConfig, BoardLifting
+from pipeline.sim.tasks.bimanual import (
+    BoardLiftConfig,
+    BoardLifting,
+    BoxOpening,
+    BoxOpeningConfig,
+)
 
 
 @pytest.fixture(scope="module")
@@ -189,7 +194,16 @@ def test_a_two_robot_replay_on_the_dry_run_rig_and_hardware_needing_both_robots(
     assert report["max_joint_error_rad"] < 0.2
 
 
-def test_every_stage_takes_the_two_robot_task(tmp_path):
+EASY = {  # variants in which any gated episode succeeds quickly (collection needs successes)
+    "board_lifting": lambda: BoardLifting(
+        BoardLiftConfig(target_height=0.2, height_tolerance=1.0, success_hold_steps=3)
+    ),
+    "box_opening": lambda: BoxOpening(BoxOpeningConfig(angle_tolerance=10.0, success_hold_steps=3)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(EASY))
+def test_every_stage_takes_the_two_robot_task(tmp_path, name):
     from pipeline.cli import main
     from pipeline.distill.collect import CollectConfig, run_collect
     from pipeline.distill.student import load_student
@@ -197,17 +211,15 @@ def test_every_stage_takes_the_two_robot_task(tmp_path):
     teachers, data, students = tmp_path / "t", tmp_path / "d", tmp_path / "s"
     main(
         [
-            "teacher", "--task", "board_lifting", "--num-envs", "2", "--total-steps", "32",
+            "teacher", "--task", name, "--num-envs", "2", "--total-steps", "32",
             "--eval-envs", "1", "--threads", "1", "--out", str(teachers), "--no-progress",
             "--ppo.hidden", "32", "32", "--ppo.epochs", "1", "--ppo.minibatches", "1",
         ]
     )  # fmt: skip
-    ckpt = teachers / "board_lifting" / "contact_explorer" / "seed0" / "last.safetensors"
-    easy = BoardLifting(
-        BoardLiftConfig(target_height=0.2, height_tolerance=1.0, success_hold_steps=3)
-    )
+    ckpt = teachers / name / "contact_explorer" / "seed0" / "last.safetensors"
+    easy = EASY[name]()
     cfg = CollectConfig(
-        teacher=ckpt, task="board_lifting", num_envs=2, threads=1, out=data, progress=False,
+        teacher=ckpt, task=name, num_envs=2, threads=1, out=data, progress=False,
         episodes=2, flush_every=2,
     )  # fmt: skip
     run_collect(cfg, task=easy)
@@ -221,7 +233,7 @@ def test_every_stage_takes_the_two_robot_task(tmp_path):
         ]
     )  # fmt: skip
     student, meta = load_student(students / "student.safetensors")
-    assert meta["task"] == "board_lifting"
+    assert meta["task"] == name
     assert (student.cfg.proprio_dim, student.cfg.action_dim) == (46, 44)
     # ... and deploy: the student on the two-arm dry-run rig, then a collected episode replayed.
     main(
@@ -233,3 +245,111 @@ def test_every_stage_takes_the_two_robot_task(tmp_path):
     timing = json.loads((tmp_path / "deploy" / "timing.json").read_text())
     assert timing["timing"]["ticks"] == 5
     main(["deploy", "--dry-run", "--replay", str(data), "--out", str(tmp_path / "replay")])
+
+
+# ----- Bimanual Object Opening ----------------------------------------------------------------
+@pytest.fixture(scope="module")
+def box():
+    return make_task("box_opening")
+
+
+def _set_lid(task, d, angle: float) -> None:
+    """Put the lid `angle` open about the hinge of the base where it stands now."""
+    b = task.base_qpos
+    centre, quat = d.qpos[b : b + 3].copy(), d.qpos[b + 3 : b + 7].copy()
+    rot = np.zeros(9)
+    mujoco.mju_quat2Mat(rot, quat)
+    rot = rot.reshape(3, 3)
+    axis = rot @ np.array([-1.0, 0.0, 0.0])
+    turn_q = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(turn_q, axis, angle)
+    turn = np.zeros(9)
+    mujoco.mju_quat2Mat(turn, turn_q)
+    turn = turn.reshape(3, 3)
+    hinge = centre + rot @ task.hinge_offset()
+    lid = hinge + turn @ (rot @ (task.lid_offset() - task.hinge_offset()))
+    q = task.target_qpos
+    d.qpos[q : q + 3] = lid
+    mujoco.mju_mulQuat(d.qpos[q + 3 : q + 7], turn_q, quat)
+    d.qvel[:] = 0.0
+
+
+def test_the_lid_turns_on_its_hinge_and_the_angle_reads_it(box):
+    """The lid is a free body held on the base's edge by two connect constraints: closed it
+    rests on the base, turned by hand it keeps its hinge line, the read angle is the turn,
+    and at the goal angle its pose is the goal pose the reset returned."""
+    sim = BatchedSim(box, num_envs=1, seed=0, threads=1)
+    sim.reset()
+    goal = sim.goal[0].copy()
+    for _ in range(10):
+        res = sim.step(torch.zeros(1, 44))
+    r = sim._obs["reads"]
+    assert abs(float(box.lid_angle(r)[0])) < 0.01 and bool(res.reward_terms["gate"][0])
+    m, d = sim.models[0], sim.datas[0]
+    for angle in (0.5, 1.2, box.cfg.target_angle):
+        _set_lid(box, d, angle)
+        mujoco.mj_forward(m, d)
+        r = box.sensors(d.sensordata[None])
+        r = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in r.items()}
+        assert float(box.lid_angle(r)[0]) == pytest.approx(angle, abs=1e-3)
+        # The constraints hold where the lid was put: no violation of the hinge.
+        assert np.abs(d.efc_pos[d.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY]).max() < 1e-3
+    q = box.target_qpos
+    assert np.allclose(d.qpos[q : q + 3], goal[:3], atol=0.01)  # the goal: where it stands now
+    # Beyond the goal the lid rests on the stops, inside the goal's tolerance.
+    _set_lid(box, d, 1.7)
+    mujoco.mj_forward(m, d)
+    for _ in range(200):
+        mujoco.mj_step(m, d)
+    r = {
+        k: torch.as_tensor(v, dtype=torch.float32)
+        for k, v in box.sensors(d.sensordata[None]).items()
+    }
+    rest = float(box.lid_angle(r)[0])
+    assert abs(rest - box.cfg.stop_angle) < 0.05
+    assert abs(rest - box.cfg.target_angle) < box.cfg.angle_tolerance
+
+
+def test_a_scripted_lift_opens_the_box(box):
+    """Feasibility: the left hand presses the base's ledge, the right hand's pads go under the
+    lid's overhang and turn it open to the stops; success only with the lid within 0.1 rad of
+    a quarter turn and the base upright on the table for 17 steps."""
+    sim = BatchedSim(box, num_envs=4, seed=0, threads=1)
+    sim.reset()
+    policy = LiftLid(sim)
+    done = np.zeros(4, dtype=bool)
+    won = np.zeros(4, dtype=bool)
+    for _ in range(box.cfg.episode_steps):
+        res = sim.step(policy())
+        new = res.success.numpy() & ~done
+        if new.any():
+            theta = res.reward_terms["progress"].numpy()[new] * box.cfg.target_angle
+            assert (np.abs(theta - box.cfg.target_angle) < box.cfg.angle_tolerance).all()
+            assert res.reward_terms["gate"].numpy()[new].all()
+        won |= new
+        done |= (res.terminated | res.truncated).numpy()
+        if done.all():
+            break
+    assert int(won.sum()) >= 3, f"{int(won.sum())} of 4 opened"
+    assert res.info["unstable_resets"] == 0
+
+
+def test_the_opening_gate_and_each_hands_reach(box):
+    """The gate is the base on the table and upright; the left hand's reach is measured to
+    the base, the right hand's to the lid."""
+    sim = BatchedSim(box, num_envs=1, seed=0, threads=1)
+    sim.reset()
+    sim.step(torch.zeros(1, 44))
+    r = sim._obs["reads"]
+    assert bool(box.contact_gate(r, None)[0])
+    left = ~box._right_kp
+    to_base = box.base_distance(r, r["kp_pos"][:, left])
+    assert (to_base > 0.05).all()  # the left hand starts above the ledge
+    # A tipped base closes the gate.
+    tipped = dict(r)
+    c, s = np.cos(0.3), np.sin(0.3)
+    tipped["base_axes"] = torch.tensor([[[1.0, 0, 0], [0, c, s], [0, -s, c]]], dtype=torch.float32)
+    assert not bool(box.contact_gate(tipped, None)[0])
+    lifted = dict(r)
+    lifted["base_pos"] = r["base_pos"] + torch.tensor([0.0, 0.0, 0.05])
+    assert not bool(box.contact_gate(lifted, None)[0])

@@ -163,7 +163,10 @@ def test_action_shape_is_checked():
 
 
 def test_unknown_task_names_the_registered_ones():
-    names = "board_lifting, box_push, grasping, inhand, retrieval, singulation, tiled_retrieval"
+    names = (
+        "board_lifting, box_opening, box_push, grasping, inhand, retrieval, singulation, "
+        "tiled_retrieval"
+    )
     with pytest.raises(ValueError, match=f"registered tasks: {names}"):
         get_task_class("pick_place")
 

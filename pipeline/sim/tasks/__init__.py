@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 
 from pipeline.sim.tasks.base import Task, TaskConfig
-from pipeline.sim.tasks.bimanual import BoardLifting
+from pipeline.sim.tasks.bimanual import BoardLifting, BoxOpening
 from pipeline.sim.tasks.box_push import BoxPush
 from pipeline.sim.tasks.grasping import Grasping
 from pipeline.sim.tasks.inhand import InHandReorientation
@@ -29,6 +29,7 @@ TASKS: dict[str, type[Task]] = {
         Grasping,
         InHandReorientation,
         BoardLifting,
+        BoxOpening,
     )
 }
 DEFAULT_TASK = "singulation"

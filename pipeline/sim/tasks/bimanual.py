@@ -1,4 +1,5 @@
-"""Two xArm7 + LEAP robots: the bimanual task base and Bimanual Board Lifting.
+"""Two xArm7 + LEAP robots: the bimanual task base, Bimanual Board Lifting and Bimanual Object
+Opening (a box with a hinged lid: `BoxOpening`, its own docstring).
 
 Robots: a right hand on one arm and a mirrored left hand on another, the bases 0.60 m apart and
 0.50 m behind the object along the arms' forward axis (+x), as in the published bimanual tasks.
@@ -45,7 +46,7 @@ from pipeline.sim.robot import (
     add_robot,
     base_spec,
 )
-from pipeline.sim.tasks.base import RewardState, Task, TaskConfig
+from pipeline.sim.tasks.base import DomainRandomization, Range, RewardState, Task, TaskConfig
 from pipeline.sim.tasks.hand_arm import robot_sensor_groups
 
 SIDES = ("r", "l")  # right robot first, everywhere (actions, proprio, keypoints)
@@ -423,3 +424,277 @@ class BoardLifting(BimanualTask):
 
     def failed(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
         return r["obj_pose"][:, 2] < self.cfg.fall_height
+
+
+# ----- Bimanual Object Opening ------------------------------------------------------------------
+# The lid turns about its hinge axis, the base's top edge at +y, pointing -x (so a positive
+# angle raises the lid's free edge at -y, the right hand's side).
+HINGE_AXIS = np.array([-1.0, 0.0, 0.0])
+# The right hand's start: palm up (flange +x = +z), fingers towards the box (flange z = +y).
+PALM_UP_FINGERS_LEFT = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class BoxOpeningConfig(BimanualConfig):
+    """A box with a hinged lid on a table (our frame, metres)."""
+
+    table_top: float = 0.10
+    object_x: float = 0.45
+    base_size: tuple[float, float, float] = (0.36, 0.10, 0.08)  # x, y, z
+    base_mass: float = 0.30  # kg
+    lid_size: tuple[float, float, float] = (0.14, 0.13, 0.015)  # its -y edge overhangs by 3 cm
+    lid_mass: float = 0.12
+    # The hinge's damping (N m s/rad) and dry friction (N m), on the lid's free joint: the
+    # base barely turns, so they act on the lid's turn about the hinge.
+    hinge_damping: float = 0.02
+    hinge_friction: float = 0.03
+    friction: float = 0.8
+    target_angle: float = 1.57  # theta*: the lid a quarter turn open
+    stop_angle: float = 1.62  # the lid rests on the base's stops this far open
+    angle_tolerance: float = 0.10  # delta_theta
+    max_tilt: float = 0.20  # rad: the gate's bound on the base's orientation change
+    on_table: float = 0.01  # m: the base's lowest point at most this far above the table
+    xy_noise: float = 0.01
+    yaw_noise: float = 0.05
+    episode_steps: int = 120
+    w_target: float = 100.0  # the appendix's (w_t, w_s) for object opening
+    w_success: float = 200.0
+    # The lid is articulated: its size stays as built (the hinge does not scale with it).
+    dr: DomainRandomization = field(
+        default_factory=lambda: DomainRandomization(size_scale=Range(1.0, 1.0))
+    )
+
+
+class BoxOpening(BimanualTask):
+    """Open a box's hinged lid a quarter turn while the base stays on the table, upright.
+
+    The paper's Bimanual Object Opening (its ARCTIC box; a primitive box here). The lid is the
+    task's target (ContactExplorer's surface, counters and object state; the teacher's
+    `target_pose`), a free body held to the base on its hinge axis by two MuJoCo `connect`
+    constraints, so the target is a free body in every stage (the deploy rig and replay read
+    its 7 qpos as for the other tasks). The base is a second free body (`box_base`). The right
+    hand's reach term is measured to the lid, the left's to the base (the appendix: each hand
+    against its part); ContactExplorer counts contacts on the lid only.
+
+    phi = theta / theta* (theta the lid's angle about the hinge, from the two bodies'
+    orientations); goal indicator |theta - theta*| < 0.10 under the gate; the gate (the
+    appendix's for opening): the base on the table, its orientation within 0.20 rad of its
+    start; w_r 5, w_t 100, w_s 200; 120 steps, success held 17. The base's top is wider than
+    the lid (ledges at both x ends) for a hand that holds it down.
+    """
+
+    name = "box_opening"
+    description = (
+        "Bimanual Object Opening: two xArm + LEAP robots open a box's hinged lid a quarter turn "
+        "while its base stays on the table"
+    )
+    Config = BoxOpeningConfig
+    cfg: BoxOpeningConfig
+
+    # ----- geometry -----
+    def base_centre(self) -> np.ndarray:
+        cfg = self.cfg
+        return np.array([cfg.object_x, 0.0, cfg.table_top + cfg.base_size[2] / 2])
+
+    def lid_offset(self) -> np.ndarray:
+        """The lid's centre relative to the base's when closed (base frame)."""
+        _, by, bz = self.cfg.base_size
+        _, ly, lz = self.cfg.lid_size
+        return np.array([0.0, by / 2 - ly / 2, bz / 2 + lz / 2])
+
+    def hinge_offset(self) -> np.ndarray:
+        """The hinge axis' midpoint relative to the base's centre (base frame)."""
+        _, by, bz = self.cfg.base_size
+        return np.array([0.0, by / 2, bz / 2])
+
+    def build_scene(self, spec: mujoco.MjSpec) -> None:
+        cfg = self.cfg
+        self.target_shape = ObjectShape("box", cfg.lid_size)
+        c = self.base_centre()
+        spec.worldbody.add_geom(
+            name="table",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[0.30, 0.40, 0.01],
+            pos=[c[0], 0.0, cfg.table_top - 0.01],
+            contype=SCENE_BIT,
+            conaffinity=SCENE_BIT | ROBOT_BIT,
+            friction=[cfg.friction, 0.005, 0.0001],
+            rgba=[0.6, 0.45, 0.3, 1],
+        )
+        base = spec.worldbody.add_body(name="box_base", pos=c.tolist())
+        base.add_freejoint(name="box_base_joint")
+        base.add_geom(
+            name="box_base_geom",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[s / 2 for s in cfg.base_size],
+            mass=cfg.base_mass,
+            contype=SCENE_BIT,
+            conaffinity=SCENE_BIT | ROBOT_BIT,
+            friction=[cfg.friction, 0.005, 0.0001],
+            rgba=[0.35, 0.5, 0.75, 1],
+        )
+        lid = spec.worldbody.add_body(name="target", pos=(c + self.lid_offset()).tolist())
+        joint = lid.add_freejoint(name="target_joint")
+        joint.damping = [cfg.hinge_damping] * 3
+        joint.frictionloss = cfg.hinge_friction
+        lid.add_geom(
+            name="target_geom",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[s / 2 for s in cfg.lid_size],
+            mass=cfg.lid_mass,
+            contype=SCENE_BIT,
+            conaffinity=SCENE_BIT | ROBOT_BIT,
+            friction=[cfg.friction, 0.005, 0.0001],
+            rgba=[0.85, 0.75, 0.55, 1],
+        )
+        # Stops behind the hinge: the open lid's top face rests on them at `stop_angle`.
+        h, lz = self.hinge_offset(), cfg.lid_size[2]
+        over = cfg.stop_angle - np.pi / 2
+        up = 0.04  # the stops' height above the hinge
+        for x in (-0.05, 0.05):
+            base.add_geom(
+                name=f"lid_stop{'ab'[x > 0]}",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[0.01, 0.005, 0.01],
+                pos=[x, h[1] + lz + up * np.sin(over) + 0.005, h[2] + up],
+                contype=SCENE_BIT,
+                conaffinity=SCENE_BIT | ROBOT_BIT,
+                rgba=[0.3, 0.3, 0.35, 1],
+            )
+        # The hinge: two points of the lid's +y bottom edge held on the base's top edge.
+        hinge_in_lid = self.hinge_offset() - self.lid_offset()
+        half = cfg.lid_size[0] / 2
+        for x in (-half, half):
+            eq = spec.add_equality(name=f"hinge{'ab'[x > 0]}")
+            eq.type = mujoco.mjtEq.mjEQ_CONNECT
+            eq.objtype = mujoco.mjtObj.mjOBJ_BODY
+            eq.name1, eq.name2 = "target", "box_base"
+            eq.data[:3] = hinge_in_lid + np.array([x, 0.0, 0.0])
+            eq.solref = [0.005, 1.0]
+
+    def start_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        cfg = self.cfg
+        c = self.base_centre()
+        top = c[2] + cfg.base_size[2] / 2
+        lid_edge = c[1] + cfg.base_size[1] / 2 - cfg.lid_size[1]
+        return {  # right: in front of the lid's free edge, below it; left: above the +x ledge
+            "r": (np.array([c[0], lid_edge - 0.22, top - 0.03]), PALM_UP_FINGERS_LEFT),
+            "l": (np.array([c[0] + 0.13, c[1] + 0.12, top + 0.20]), PALM_TO_RIGHT),
+        }
+
+    def contact_group_geoms(self, model: mujoco.MjModel) -> dict[str, list[str]]:
+        return {"table": ["table"]}
+
+    def obstacle_geoms(self) -> list[str]:
+        return ["table"]
+
+    def sensor_groups(self) -> dict[str, list[tuple[str, str, str]]]:
+        base = ("XBODY", "box_base")
+        return super().sensor_groups() | {
+            "base_pos": [("FRAMEPOS", *base)],
+            "base_quat": [("FRAMEQUAT", *base)],
+            "base_axes": [(f"FRAME{a}AXIS", *base) for a in "XYZ"],
+            "base_linvel": [("FRAMELINVEL", *base)],
+            "base_angvel": [("FRAMEANGVEL", *base)],
+        }
+
+    def _resolve(self, model: mujoco.MjModel) -> None:
+        super()._resolve(model)
+        body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "box_base")
+        self.base_qpos = int(model.jnt_qposadr[model.body_jntadr[body]])
+
+    # ----- reset -----
+    def reset_copy(self, model, data, rng) -> np.ndarray:
+        cfg = self.cfg
+        mujoco.mj_resetData(model, data)
+        self.reset_robots(model, data, rng)
+        c = self.base_centre()
+        c[:2] += rng.uniform(-1, 1, 2) * cfg.xy_noise
+        c[2] += 1e-4
+        yaw = rng.uniform(-1, 1) * cfg.yaw_noise
+        rot = _rot_z(yaw)
+        quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+        data.qpos[self.base_qpos : self.base_qpos + 7] = [*c, *quat]
+        q = self.target_qpos
+        data.qpos[q : q + 7] = [*(c + rot @ self.lid_offset()), *quat]
+        mujoco.mj_forward(model, data)
+        # The goal: the lid turned theta* about the hinge.
+        hinge = c + rot @ self.hinge_offset()
+        turn = _rot_axis(rot @ HINGE_AXIS, cfg.target_angle)
+        centre = hinge + turn @ (rot @ (self.lid_offset() - self.hinge_offset()))
+        goal_rot = turn @ rot
+        goal_quat = np.zeros(4)
+        mujoco.mju_mat2Quat(goal_quat, goal_rot.reshape(-1))
+        return np.concatenate([centre, goal_quat])
+
+    # ----- reads -----
+    def lid_angle(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(N,) theta: the lid's turn about the hinge relative to the base."""
+        base, lid = r["base_axes"], r["obj_axes"]  # rows: the frames' axes in the world
+        rel = base @ lid.transpose(1, 2)  # R_base^T R_lid
+        # A turn by theta about -x: rel[1, 1] = cos, rel[2, 1] = -sin.
+        return torch.atan2(-rel[:, 2, 1], rel[:, 1, 1])
+
+    def base_tilt(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(N,) the base's orientation displacement (rad): the angle of its rotation from the
+        nominal start (upright, unturned; the start's yaw noise is at most `yaw_noise`)."""
+        trace = r["base_axes"].diagonal(dim1=1, dim2=2).sum(-1)
+        return torch.arccos(((trace - 1.0) / 2.0).clamp(-1.0, 1.0))
+
+    def base_distance(self, r: dict[str, torch.Tensor], points: torch.Tensor) -> torch.Tensor:
+        """(N, P) distance of world points (N, P, 3) to the base's box."""
+        local = (points - r["base_pos"][:, None]) @ r["base_axes"].transpose(1, 2)
+        half = torch.tensor(self.cfg.base_size, dtype=local.dtype) / 2
+        return (local.abs() - half).clamp(min=0.0).norm(dim=-1)
+
+    def privileged_layout(self) -> dict[str, int]:
+        return super().privileged_layout() | {"base_pose": 7, "base_vel": 6, "lid_angle": 1}
+
+    def privileged(self, r: dict[str, torch.Tensor], prev_action: torch.Tensor) -> torch.Tensor:
+        extra = [
+            r["base_pos"],
+            r["base_quat"],
+            r["base_linvel"],
+            r["base_angvel"],
+            self.lid_angle(r)[:, None],
+        ]
+        return torch.cat([super().privileged(r, prev_action), *extra], dim=1)
+
+    # ----- reward -----
+    def progress(self, r: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        theta = self.lid_angle(r)
+        return theta / self.cfg.target_angle, (theta - self.cfg.target_angle).abs()
+
+    def goal_tolerance(self) -> float:
+        return self.cfg.angle_tolerance
+
+    def contact_gate(self, r: dict[str, torch.Tensor], tip: torch.Tensor) -> torch.Tensor:
+        cfg = self.cfg
+        half = torch.tensor(cfg.base_size, dtype=r["base_pos"].dtype) / 2
+        lowest = r["base_pos"][:, 2] - (r["base_axes"][:, :, 2].abs() * half).sum(dim=1)
+        on_table = lowest < cfg.table_top + cfg.on_table
+        return on_table & (self.base_tilt(r) < cfg.max_tilt)
+
+    def reward(self, r, kp_dist, gate, action, state):
+        # Each hand's reach against its part: the right hand's to the lid (the simulation's
+        # keypoint distances), the left hand's to the base.
+        left = ~self._right_kp
+        kp_dist = kp_dist.clone()
+        kp_dist[:, left] = self.base_distance(r, r["kp_pos"][:, left])
+        return super().reward(r, kp_dist, gate, action, state)
+
+    def failed(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
+        return r["base_pos"][:, 2] < self.cfg.table_top - 0.05
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rot_axis(axis: np.ndarray, angle: float) -> np.ndarray:
+    quat = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(quat, axis, angle)
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, quat)
+    return mat.reshape(3, 3)
