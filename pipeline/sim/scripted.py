@@ -454,7 +454,11 @@ class LiftLid:
             slide_steps,
             lift_steps,
         )
-        self.rot = {s: rot for s, (_, rot) in self.task.start_poses().items()}
+        from pipeline.sim.tasks.bimanual import PALM_UP_FINGERS_LEFT
+
+        # The right hand turns palm up (fingers towards the box) on the way; the left keeps
+        # its start orientation.
+        self.rot = {"r": PALM_UP_FINGERS_LEFT, "l": self.task.start_poses()["l"][1]}
         # Per side: the fingertip keypoints of the index, middle and ring fingers (their pads).
         fingers, tip = np.asarray(self.task.keypoint_fingers()), self.task.keypoint_is_tip()
         self.tips = {

@@ -577,8 +577,9 @@ class BoxOpening(BimanualTask):
         c = self.base_centre()
         top = c[2] + cfg.base_size[2] / 2
         lid_edge = c[1] + cfg.base_size[1] / 2 - cfg.lid_size[1]
-        return {  # right: in front of the lid's free edge, below it; left: above the +x ledge
-            "r": (np.array([c[0], lid_edge - 0.22, top - 0.03]), PALM_UP_FINGERS_LEFT),
+        return {  # fingers down, the palms facing +y / -y: the right hand above the lid's free
+            # edge, the left one above the base's +x ledge
+            "r": (np.array([c[0], lid_edge - 0.08, top + 0.20]), PALM_TO_LEFT),
             "l": (np.array([c[0] + 0.13, c[1] + 0.12, top + 0.20]), PALM_TO_RIGHT),
         }
 
