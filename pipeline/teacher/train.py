@@ -39,7 +39,7 @@ from pipeline.teacher.checkpoint import (
     save_checkpoint,
     state_tensors,
 )
-from pipeline.teacher.explorer import EXPLORE_KEYS, ContactExplorerConfig
+from pipeline.teacher.explorer import EXPLORE_KEYS, Bonus, ContactExplorerConfig
 from pipeline.teacher.ppo import PPO, PPOConfig
 
 RECENT = 200  # finished training episodes behind `train_success` and `episode_return`
@@ -260,6 +260,7 @@ class TeacherRun:
             "adv_norm": task_cls.ppo_adv_norm,
         }
         unset = {k: v for k, v in task_ppo.items() if getattr(cfg.ppo, k) is None}
+        asked_groups = cfg.ppo.adv_norm == "group"
         if unset:
             cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, **unset))
         if cfg.method not in METHODS:
@@ -283,6 +284,17 @@ class TeacherRun:
         self.bonus = make_bonus(
             cfg.method, explore_context(self.sim), seed=cfg.seed, explorer=cfg.explorer
         )
+        if cfg.ppo.adv_norm == "group" and type(self.bonus).rollout_groups is Bonus.rollout_groups:
+            if asked_groups:
+                self.sim.close()
+                raise ValueError(
+                    f"--ppo.adv-norm group needs state clusters, which {cfg.method!r} has not "
+                    "(contact_explorer and its ablations have them)"
+                )
+            # The task's default, on a method without clusters: the usual normalisation.
+            ppo_cfg = dataclasses.replace(cfg.ppo, adv_norm="batch")
+            self.cfg = cfg = dataclasses.replace(cfg, ppo=ppo_cfg)
+            self.ppo.cfg = ppo_cfg
         self.step = 0
         self.iteration = 0
         self.evals: list[tuple[int, float]] = []

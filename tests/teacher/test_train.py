@@ -287,3 +287,12 @@ def test_per_group_advantages_take_the_explorers_clusters(tmp_path, monkeypatch)
         assert g.shape == (SMALL_PPO.rollout_steps, 4) and 0 <= int(g.min()) <= int(g.max())
         assert int(g.max()) < n_clusters
     assert TeacherRun(tiny(tmp_path / "b")).ppo.cfg.adv_norm == "batch"  # the task's default
+    # A method without state clusters: refused when asked for, the usual when a task's default.
+    with pytest.raises(ValueError, match="needs state clusters"):
+        TeacherRun(tiny(tmp_path / "c", method="tr", ppo=ppo))
+    from pipeline.sim.tasks.box_push import BoxPush
+
+    monkeypatch.setattr(BoxPush, "ppo_adv_norm", "group")
+    tr = TeacherRun(tiny(tmp_path / "d", method="tr"))
+    assert tr.ppo.cfg.adv_norm == tr.cfg.ppo.adv_norm == "batch"
+    assert TeacherRun(tiny(tmp_path / "e")).ppo.cfg.adv_norm == "group"
