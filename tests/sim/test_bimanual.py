@@ -353,3 +353,16 @@ def test_the_opening_gate_and_each_hands_reach(box):
     lifted = dict(r)
     lifted["base_pos"] = r["base_pos"] + torch.tensor([0.0, 0.0, 0.05])
     assert not bool(box.contact_gate(lifted, None)[0])
+    # The displacement counts from each episode's own start: collection's randomised yaw
+    # (up to 0.15 rad) leaves the gate's 0.2 rad whole.
+    import dataclasses
+
+    cfg = BoxOpeningConfig()
+    wide = BoxOpening(dataclasses.replace(cfg, dr=dataclasses.replace(cfg.dr, enabled=True)))
+    sim = BatchedSim(wide, num_envs=4, seed=0, threads=1)
+    sim.reset()
+    sim.step(torch.zeros(4, 44))
+    r = sim._obs["reads"]
+    yaw = torch.atan2(r["base_axes"][:, 0, 1], r["base_axes"][:, 0, 0]).abs()
+    assert float(yaw.max()) > 0.06  # wider than the default noise
+    assert float(wide.base_tilt(r).max()) < 0.01

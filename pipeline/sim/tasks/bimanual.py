@@ -46,7 +46,14 @@ from pipeline.sim.robot import (
     add_robot,
     base_spec,
 )
-from pipeline.sim.tasks.base import DomainRandomization, Range, RewardState, Task, TaskConfig
+from pipeline.sim.tasks.base import (
+    DomainRandomization,
+    Range,
+    RewardState,
+    Task,
+    TaskConfig,
+    quat_to_mat,
+)
 from pipeline.sim.tasks.hand_arm import robot_sensor_groups
 
 SIDES = ("r", "l")  # right robot first, everywhere (actions, proprio, keypoints)
@@ -601,6 +608,10 @@ class BoxOpening(BimanualTask):
 
     def _resolve(self, model: mujoco.MjModel) -> None:
         super()._resolve(model)
+        # turn(hinge, theta*)^T: from the goal lid's orientation back to the start's (in the
+        # base frame the hinge axis is HINGE_AXIS whatever the base's yaw).
+        untarget = _rot_axis(HINGE_AXIS, self.cfg.target_angle).T
+        self._untarget = torch.as_tensor(untarget, dtype=torch.float32)
         body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "box_base")
         self.base_qpos = int(model.jnt_qposadr[model.body_jntadr[body]])
 
@@ -610,9 +621,15 @@ class BoxOpening(BimanualTask):
         mujoco.mj_resetData(model, data)
         self.reset_robots(model, data, rng)
         c = self.base_centre()
-        c[:2] += rng.uniform(-1, 1, 2) * cfg.xy_noise
+        xy_noise, yaw_noise = cfg.xy_noise, cfg.yaw_noise
+        if cfg.dr.enabled:  # collection's randomisation: the box's placement varies more
+            xy_noise, yaw_noise = (
+                xy_noise + cfg.dr.pose_noise_pos,
+                yaw_noise + cfg.dr.pose_noise_yaw,
+            )
+        c[:2] += rng.uniform(-1, 1, 2) * xy_noise
         c[2] += 1e-4
-        yaw = rng.uniform(-1, 1) * cfg.yaw_noise
+        yaw = rng.uniform(-1, 1) * yaw_noise
         rot = _rot_z(yaw)
         quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
         data.qpos[self.base_qpos : self.base_qpos + 7] = [*c, *quat]
@@ -637,9 +654,14 @@ class BoxOpening(BimanualTask):
         return torch.atan2(-rel[:, 2, 1], rel[:, 1, 1])
 
     def base_tilt(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
-        """(N,) the base's orientation displacement (rad): the angle of its rotation from the
-        nominal start (upright, unturned; the start's yaw noise is at most `yaw_noise`)."""
-        trace = r["base_axes"].diagonal(dim1=1, dim2=2).sum(-1)
+        """(N,) the base's orientation displacement from its start (rad). The start is not
+        stored: it is the goal's lid orientation turned back by theta* about the hinge (the
+        goal is the lid turned theta* from the closed lid, which sits as the base does)."""
+        goal = quat_to_mat(r["goal_pose"][:, 3:7].to(r["base_axes"].dtype))  # R_goal
+        start = goal @ self._untarget.to(goal.dtype)  # R_start = R_goal turn(a, theta*)^T
+        # rel = R_start^T R_base; `base_axes` rows are the base's axes: R_base^T.
+        rel = start.transpose(1, 2) @ r["base_axes"].transpose(1, 2)
+        trace = rel.diagonal(dim1=1, dim2=2).sum(-1)
         return torch.arccos(((trace - 1.0) / 2.0).clamp(-1.0, 1.0))
 
     def base_distance(self, r: dict[str, torch.Tensor], points: torch.Tensor) -> torch.Tensor:
