@@ -487,7 +487,11 @@ class BoxOpening(BimanualTask):
     orientations); goal indicator |theta - theta*| < 0.10 under the gate; the gate (the
     appendix's for opening): the base on the table, its orientation within 0.20 rad of its
     start; w_r 5, w_t 100, w_s 200; 120 steps, success held 17. The base's top is wider than
-    the lid (ledges at both x ends) for a hand that holds it down.
+    the lid (ledges at both x ends) for a hand that holds it down. The hinge has some damping
+    and dry friction (the lid stays where it is put), and two stops on the base catch the lid
+    at 1.62 rad, inside the goal's tolerance: a lid pushed fully open is a success. Both hands
+    start 20 cm above their part, fingers down (the right above the lid's free edge, the left
+    above the +x ledge): from a start under the lid, a few PPO iterations flipped it open.
     """
 
     name = "box_opening"
