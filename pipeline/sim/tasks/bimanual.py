@@ -546,7 +546,7 @@ class BoxOpening(BimanualTask):
         )
         lid = spec.worldbody.add_body(name="target", pos=(c + self.lid_offset()).tolist())
         joint = lid.add_freejoint(name="target_joint")
-        joint.damping = [cfg.hinge_damping] * 3
+        joint.damping = [cfg.hinge_damping, 0.0, 0.0]  # linear only (the rest: polynomial terms)
         joint.frictionloss = cfg.hinge_friction
         lid.add_geom(
             name="target_geom",
