@@ -616,6 +616,7 @@ class BoxOpening(BimanualTask):
         # base frame the hinge axis is HINGE_AXIS whatever the base's yaw).
         untarget = _rot_axis(HINGE_AXIS, self.cfg.target_angle).T
         self._untarget = torch.as_tensor(untarget, dtype=torch.float32)
+        self._base_half = torch.tensor(self.cfg.base_size, dtype=torch.float32) / 2
         body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "box_base")
         self.base_qpos = int(model.jnt_qposadr[model.body_jntadr[body]])
 
@@ -634,7 +635,7 @@ class BoxOpening(BimanualTask):
         c[:2] += rng.uniform(-1, 1, 2) * xy_noise
         c[2] += 1e-4
         yaw = rng.uniform(-1, 1) * yaw_noise
-        rot = _rot_z(yaw)
+        rot = _rot_axis(np.array([0.0, 0.0, 1.0]), yaw)
         quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
         data.qpos[self.base_qpos : self.base_qpos + 7] = [*c, *quat]
         q = self.target_qpos
@@ -671,7 +672,7 @@ class BoxOpening(BimanualTask):
     def base_distance(self, r: dict[str, torch.Tensor], points: torch.Tensor) -> torch.Tensor:
         """(N, P) distance of world points (N, P, 3) to the base's box."""
         local = (points - r["base_pos"][:, None]) @ r["base_axes"].transpose(1, 2)
-        half = torch.tensor(self.cfg.base_size, dtype=local.dtype) / 2
+        half = self._base_half.to(local.dtype)
         return (local.abs() - half).clamp(min=0.0).norm(dim=-1)
 
     def privileged_layout(self) -> dict[str, int]:
@@ -697,7 +698,7 @@ class BoxOpening(BimanualTask):
 
     def contact_gate(self, r: dict[str, torch.Tensor], tip: torch.Tensor) -> torch.Tensor:
         cfg = self.cfg
-        half = torch.tensor(cfg.base_size, dtype=r["base_pos"].dtype) / 2
+        half = self._base_half.to(r["base_pos"].dtype)  # made once in `_resolve`
         lowest = r["base_pos"][:, 2] - (r["base_axes"][:, :, 2].abs() * half).sum(dim=1)
         on_table = lowest < cfg.table_top + cfg.on_table
         return on_table & (self.base_tilt(r) < cfg.max_tilt)
@@ -712,11 +713,6 @@ class BoxOpening(BimanualTask):
 
     def failed(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
         return r["base_pos"][:, 2] < self.cfg.table_top - 0.05
-
-
-def _rot_z(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _rot_axis(axis: np.ndarray, angle: float) -> np.ndarray:
