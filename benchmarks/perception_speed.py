@@ -3,8 +3,11 @@
 The point-cloud path is timed on ray-cast depth of the singulation scene seen by the default rig
 at 640x480 (several resets, with the D435 noise model, as a real rig would deliver them), target
 masks precomputed: `PointCloudBuilder(frames, masks)` only. Target (issue): median <= 15 ms.
-The sim camera's render time per view is timed at the default simulation resolution and at
-640x480. The process is pinned to one CPU and torch to one thread.
+The same path is timed on the deploy loop's 160x120 views, and its voxel stage against Open3D's
+`voxel_down_sample` on the same cropped points (the builder's `voxel.py` finds Open3D's voxels
+and means; the ratio is measured in the same run). The sim camera's render time per view is
+timed at the default simulation resolution and at 640x480. The process is pinned to one CPU and
+torch to one thread.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
+import open3d as o3d
 import torch
 
 from pipeline.perception import (
@@ -29,6 +33,7 @@ from pipeline.perception import (
     default_rig,
     target_geom_ids,
 )
+from pipeline.perception.voxel import voxel_means
 from pipeline.sim.tasks import make_task
 
 TARGET_MEDIAN_MS = 15.0
@@ -98,6 +103,44 @@ def main() -> None:
         lambda: builder.crop_points(*inputs[next(counter) % len(inputs)]), args.repeats // 3
     )
 
+    # Phase: the deploy loop's 160x120 views, and the voxel stage against Open3D's.
+    small_cams = [SimDepthCamera(c, noise=DepthNoise()) for c in rig.cameras]
+    small = []
+    for data in datas:
+        frames = [cam.capture(model, data, rng=rng) for cam in small_cams]
+        small.append((frames, [mask_fn(f) for f in frames]))
+    small_ms = timings_ms(lambda: builder(*small[next(counter) % len(small)]), args.repeats)
+    voxel = {}
+    for name, views in (("640x480", inputs), ("160x120", small)):
+        crops = [builder.crop_points(f, m) for f, m in views]
+        crops = [(p.astype(np.float64), m.astype(np.float64)) for p, m in crops]
+
+        def open3d_voxels(crops=crops) -> None:
+            p, m = crops[next(counter) % len(crops)]
+            pc = o3d.geometry.PointCloud()
+            pc.points = o3d.utility.Vector3dVector(p)
+            colours = np.zeros((len(p), 3))
+            colours[:, 0] = m
+            pc.colors = o3d.utility.Vector3dVector(colours)
+            out = pc.voxel_down_sample(builder.voxel_size)
+            np.asarray(out.points), np.asarray(out.colors)
+
+        def our_voxels(crops=crops) -> None:
+            voxel_means(*crops[next(counter) % len(crops)], builder.voxel_size)
+
+        # Alternating blocks, so that machine noise falls on both alike.
+        o3d_ms, ours_ms = [], []
+        for _ in range(5):
+            o3d_ms.append(timings_ms(open3d_voxels, args.repeats // 10))
+            ours_ms.append(timings_ms(our_voxels, args.repeats // 10))
+        o, u = summary(np.concatenate(o3d_ms)), summary(np.concatenate(ours_ms))
+        voxel[name] = {
+            "open3d": o,
+            "voxel_py": u,
+            "speedup_median": o["median_ms"] / u["median_ms"],
+            "cropped_points": [len(p) for p, _ in crops],
+        }
+
     # Phase: sim rendering per view.
     render = {}
     for res in (DEFAULT_SIM_RESOLUTION, (640, 480)):
@@ -120,6 +163,8 @@ def main() -> None:
         "crop_only_two_views_640x480": summary(crop_ms),
         "cropped_points": [s.num_cropped for s in stats],
         "voxels_before_fps": [s.num_voxels for s in stats],
+        "cloud_two_views_160x120": summary(small_ms),
+        "voxel_stage": voxel,
         "render_per_view": render,
         "target_median_ms": TARGET_MEDIAN_MS,
         "meets_target": cloud["median_ms"] <= TARGET_MEDIAN_MS,
@@ -135,6 +180,15 @@ def main() -> None:
         f"per scene: points inside the crop box {result['cropped_points']}, "
         f"voxels before FPS {result['voxels_before_fps']}"
     )
+    sm = result["cloud_two_views_160x120"]
+    print(f"two 160x120 views (the deploy loop's): median {sm['median_ms']:.2f} ms, p99 "
+          f"{sm['p99_ms']:.2f} ms")  # fmt: skip
+    for name, v in voxel.items():
+        print(
+            f"voxel stage, {name} views ({v['cropped_points'][0]} points): Open3D "
+            f"{v['open3d']['median_ms']:.2f} ms, voxel.py {v['voxel_py']['median_ms']:.2f} ms "
+            f"median ({v['speedup_median']:.1f}x)"
+        )
     for res, r in render.items():
         print(
             f"sim render per view at {res}: median {r['clean']['median_ms']:.1f} ms "

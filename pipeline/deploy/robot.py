@@ -25,6 +25,7 @@ import math
 import threading
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -456,6 +457,10 @@ class SimRigConfig:
     resolution: tuple[int, int] | None = None  # render size; None: 160x120 as in collection
     physics_wake_s: float = 0.005  # the physics thread catches up at least this often
     max_catchup_s: float = 0.25  # a longer stall is skipped (counted) rather than replayed
+    # Run the rig (physics, cameras, success) in a process of its own, as a real rig is its own
+    # machine: its threads then never hold the control loop's interpreter lock (`simproc.py`).
+    # False: threads of the loop's process (starts in no time; for tests and library use).
+    separate_process: bool = True
 
     def __post_init__(self) -> None:
         if not self.physics_wake_s > 0 or not self.max_catchup_s > 0:
@@ -523,6 +528,31 @@ class EpisodeMonitor:
         self.qpos.append(sim.datas[0].qpos.copy())
 
 
+def rig_task(task: str | Task) -> Task:
+    """The task a simulated rig can run (an xArm + LEAP task, one or two robots), built."""
+    task = make_task(task) if isinstance(task, str) else task
+    if not isinstance(task, BimanualTask) and (
+        not isinstance(task, HandArmTask)
+        or task.action_dim not in (ACTION_DIM, HAND_ONLY_ACTION_DIM)
+    ):
+        raise ValueError(
+            f"the simulated rig needs an xArm + LEAP task with {ACTION_DIM}-d (arm and hand) "
+            f"or {HAND_ONLY_ACTION_DIM}-d (hand-only) actions; {task.name!r} has "
+            f"{task.action_dim}-d actions"
+        )
+    return task
+
+
+def rig_robot(task: Task, drivers: list[JointDriver], safety: SafetyConfig | None) -> Robot:
+    """The rig's robot on its joint drivers: one xArm + LEAP, or a right and a left one."""
+    if isinstance(task, BimanualTask):
+        right, left = (
+            ArmHandRobot(d, task.arm_view(s), safety) for d, s in zip(drivers, SIDES, strict=True)
+        )
+        return BimanualRobot(right, left)
+    return ArmHandRobot(drivers[0], task, safety)
+
+
 class SimRig:
     """One real-time copy of a task: robot, cameras, success, behind the deploy interfaces."""
 
@@ -533,18 +563,8 @@ class SimRig:
         safety: SafetyConfig | None = None,
     ):
         self.cfg = cfg = cfg or SimRigConfig()
-        task = make_task(task) if isinstance(task, str) else task
+        self.task = task = rig_task(task)
         two = isinstance(task, BimanualTask)
-        if not two and (
-            not isinstance(task, HandArmTask)
-            or task.action_dim not in (ACTION_DIM, HAND_ONLY_ACTION_DIM)
-        ):
-            raise ValueError(
-                f"the simulated rig needs an xArm + LEAP task with {ACTION_DIM}-d (arm and hand) "
-                f"or {HAND_ONLY_ACTION_DIM}-d (hand-only) actions; {task.name!r} has "
-                f"{task.action_dim}-d actions"
-            )
-        self.task = task
         self.sim = BatchedSim(
             task, 1, cfg.seed, threads=1, domain_randomization=cfg.domain_randomization
         )
@@ -575,18 +595,15 @@ class SimRig:
             SimRigCamera(self, cal, cfg.camera, cfg.resolution, noise, rng.spawn(1)[0])
             for cal in self.calibration.cameras
         ]
-        if two:
-            self.robot: Robot = BimanualRobot(
-                *(
-                    ArmHandRobot(SimJointDriver(self, k), task.arm_view(s), safety)
-                    for k, s in enumerate(SIDES)
-                )
-            )
-        else:
-            self.robot = ArmHandRobot(SimJointDriver(self), task, safety)
+        self.robot: Robot = rig_robot(
+            task, [SimJointDriver(self, k) for k in range(len(self._indices))], safety
+        )
+        # Called by the physics thread after each catch-up (the separate process publishes the
+        # joint readings from it).
+        self.after_advance: Callable[[], None] | None = None
 
     # ----- lifecycle --------------------------------------------------------------------------
-    def start(self) -> None:
+    def start(self, connect_robot: bool = True) -> None:
         """Reset the scene (the task's seeded reset) and start physics and camera threads."""
         if self._running:
             return
@@ -602,7 +619,8 @@ class SimRig:
         for th in self._threads:
             th.start()
         self._running = True
-        self.robot.connect()
+        if connect_robot:
+            self.robot.connect()
 
     def stop(self) -> None:
         """Hold the robot and stop the threads (idempotent)."""
@@ -719,6 +737,21 @@ class SimRig:
     def _physics(self) -> None:
         while not self._stop.wait(self.cfg.physics_wake_s):
             self.advance()
+            if self.after_advance is not None:
+                self.after_advance()
+
+    # ----- replays (methods so that the separate-process rig can offer the same) -------------
+    def prepare_replay(self, episode: Any) -> None:
+        """Put the rig in a recorded episode's first state, frozen until the first command."""
+        from pipeline.deploy.replay import prepare_rig
+
+        prepare_rig(self, episode)
+
+    def replay_report(self, episode: Any) -> dict[str, Any]:
+        """How far the replay's object strayed from the recording (`replay.replay_report`)."""
+        from pipeline.deploy.replay import replay_report
+
+        return replay_report(self, episode)
 
     def object_pose(self) -> np.ndarray:
         """(7,) the target object's position (m) and wxyz quaternion now."""
@@ -814,6 +847,7 @@ class SimRigCamera(Camera):
         period = 1.0 / timing.rate_hz
         self.phase = float(rng.uniform(0, period)) if timing.phase_s is None else timing.phase_s
         self._latest: Frame | None = None
+        self.on_deliver: Callable[[Frame], None] | None = None  # called with each delivered frame
         self.frames_captured = 0
         self.frames_delivered = 0
         self.frames_skipped = 0  # grid slots not captured because the thread was late
@@ -858,6 +892,8 @@ class SimRigCamera(Camera):
             while pending and pending[0][0] <= now:
                 self._latest = pending.popleft()[1]
                 self.frames_delivered += 1
+                if self.on_deliver is not None:
+                    self.on_deliver(self._latest)
             if now >= next_capture:
                 frame = self.capture()
                 # Frames arrive in capture order (one USB stream): none overtakes another.

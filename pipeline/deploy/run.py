@@ -26,9 +26,10 @@ from pipeline.deploy.loop import (
     handle_signals,
 )
 from pipeline.deploy.recorder import BagRecorder, format_timing, timing_stats, write_json
-from pipeline.deploy.replay import ReplaySource, load_episode, prepare_rig, replay_report
+from pipeline.deploy.replay import ReplaySource, load_episode
 from pipeline.deploy.robot import SimRig, SimRigConfig
 from pipeline.deploy.safety import SafetyConfig
+from pipeline.deploy.simproc import RemoteSimRig
 from pipeline.distill.student import ObservationHistory, Student, latest_student, load_student
 from pipeline.interrupt import Interrupted, StopRequests
 from pipeline.perception.masks import SimMask, target_geom_ids
@@ -222,16 +223,21 @@ def _deploy(
 def _run_loop(cfg, task, episode, source, history, loop_cfg, out, early, hardware):
     """The rig, the loop, the run (the signals of `early` that came before it stop it at once)."""
     if cfg.dry_run:
-        rig: SimRig | HardwareRig = SimRig(task, cfg.sim, cfg.safety)
+        rig: SimRig | RemoteSimRig | HardwareRig = (
+            RemoteSimRig(task, cfg.sim, cfg.safety, realtime_priority=cfg.tuning.realtime_priority)
+            if cfg.sim.separate_process
+            else SimRig(task, cfg.sim, cfg.safety)
+        )
     else:
         assert hardware is not None
         rig = HardwareRig(hardware, task, cfg.safety)
+    simulated = not isinstance(rig, HardwareRig)
     bag = out / "bag"
     with rig:
         if episode is not None:
-            assert isinstance(rig, SimRig)
-            prepare_rig(rig, episode)
-        mask = SimMask(target_geom_ids(rig.model)) if isinstance(rig, SimRig) else rig.mask
+            assert not isinstance(rig, HardwareRig)
+            rig.prepare_replay(episode)
+        mask = SimMask(target_geom_ids(rig.model)) if simulated else rig.mask
         recorder = (
             BagRecorder(
                 bag, rig.robot.joint_names, [c.calibration for c in rig.cameras], cfg.record_frames
@@ -248,7 +254,7 @@ def _run_loop(cfg, task, episode, source, history, loop_cfg, out, early, hardwar
             mask,
             ObservationHistory(history),
             recorder,
-            status=rig.outcome if isinstance(rig, SimRig) else None,
+            status=None if isinstance(rig, HardwareRig) else rig.outcome,
         )
         with handle_signals(loop):
             if early.signum is not None:
@@ -256,7 +262,9 @@ def _run_loop(cfg, task, episode, source, history, loop_cfg, out, early, hardwar
                 loop.request_stop(f"signal {early.name}")
             result = loop.run()
         replay = (
-            replay_report(rig, episode) if episode is not None and isinstance(rig, SimRig) else None
+            rig.replay_report(episode)
+            if episode is not None and not isinstance(rig, HardwareRig)
+            else None
         )
     return result, recorder, replay, loop_cfg, bag, loop.stop_signal
 

@@ -348,6 +348,15 @@ def train_student(
 
 def run_distill(cfg: DistillConfig) -> dict[str, Any]:
     """Train (unless --eval-only), evaluate closed-loop, print the summary and paths."""
+    if cfg.eval_only and cfg.dataset is None and cfg.student is not None:
+        # Evaluating a given student needs no dataset: its task is in its checkpoint.
+        if cfg.teacher is None:
+            raise ValueError("--eval-only --student without --dataset needs --teacher PATH")
+        _, meta = load_student(Path(cfg.student))
+        task = str(meta["task"])
+        out = Path(cfg.out) if cfg.out is not None else Path("data/students") / task
+        with output_folder(out):
+            return _distill(cfg, Path(str(meta.get("dataset", ""))), task, cfg.teacher, out)
     root = Path(cfg.dataset) if cfg.dataset is not None else latest_dataset()
     task, teacher = dataset_task(root)
     out = Path(cfg.out) if cfg.out is not None else Path("data/students") / task

@@ -3,8 +3,9 @@
 The stages, in order (`PointCloudBuilder.build`):
 1. back-project every valid pixel (z-depth > 0) to a 3-D point and map it to the base frame;
 2. crop to the rig's workspace box (inclusive bounds) - the floor, walls and far clutter go;
-3. fuse the views and voxel-downsample (Open3D; points of a voxel are averaged), which evens out
-   the density: near surfaces and overlapping views would otherwise take most of the samples;
+3. fuse the views and voxel-downsample (Open3D's voxels and means, computed 5-10x faster by
+   `voxel.py`; points of a voxel are averaged), which evens out the density: near surfaces
+   and overlapping views would otherwise take most of the samples;
    if more than `max_fps_points` voxels remain, a second pass at a coarser voxel brings them
    near that count (FPS costs O(voxels x num_points); depth noise thickens surfaces and doubles
    the 1 cm voxels of a noisy 640x480 pair to ~12k);
@@ -31,11 +32,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 
 from pipeline.perception.calibration import Intrinsics, RigCalibration, rotate
 from pipeline.perception.cameras import Frame
 from pipeline.perception.fps import farthest_point_indices
+from pipeline.perception.voxel import voxel_means
 
 # A voxel of 1 cm keeps the book spines (3 cm) and the cube (7 cm) several voxels wide. Measured
 # on the default rig: ~1k voxels in retrieval (a small scene: slight padding at 160x120), 5-6k in
@@ -86,9 +87,15 @@ def crop_to_box(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.nda
 def voxel_downsample(
     points: np.ndarray, mask: np.ndarray, voxel_size: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(V, 3) float32 voxel means of (P, 3) points and their (V,) bool majority mask."""
-    pc = _to_open3d(points, mask).voxel_down_sample(_check_voxel(voxel_size))
-    return _from_open3d(pc)
+    """(V, 3) float32 voxel means of (P, 3) points and their (V,) bool majority mask (Open3D's
+    voxels, in the order of their first points)."""
+    points, mask = np.asarray(points), np.asarray(mask)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (P, 3), got {points.shape}")
+    if mask.shape != (len(points),):
+        raise ValueError(f"mask must have shape ({len(points)},), got {mask.shape}")
+    means, frac = voxel_means(points, mask, _check_voxel(voxel_size))
+    return means.astype(np.float32), frac >= 0.5
 
 
 def farthest_point_sample(
@@ -216,31 +223,29 @@ class PointCloudBuilder:
                 f"{self._high.tolist()} ({counts}); check the extrinsics and the crop box"
             )
         points = np.empty((total, 3), dtype=np.float64)
-        colours = np.zeros((total, 3), dtype=np.float64)
+        masked = np.empty(total, dtype=np.float64)
         k = 0
         for xyz, m in parts:
             n = len(m)
             points[k : k + n] = xyz
-            colours[k : k + n, 0] = m
+            masked[k : k + n] = m
             k += n
-        num_masked = int(colours[:, 0].sum())
+        num_masked = int(masked.sum())
 
-        # Phase: fuse, voxel-downsample (Open3D, mask as colour), farthest point sampling.
-        pc = o3d.geometry.PointCloud()
-        pc.points = o3d.utility.Vector3dVector(points)
-        pc.colors = o3d.utility.Vector3dVector(colours)
+        # Phase: fuse, voxel-downsample (Open3D's voxels and means, `voxel.py`), farthest point
+        # sampling.
         voxel = self.voxel_size
-        pc = pc.voxel_down_sample(voxel)
-        if len(pc.points) > self.max_fps_points:
+        means, frac = voxel_means(points, masked, voxel)
+        if len(means) > self.max_fps_points:
             # Surfaces: the voxel count goes as 1 / size^2. The voxel means are re-averaged
             # (and so is the mask fraction, thresholded once at the end).
-            voxel *= math.sqrt(len(pc.points) / self.max_fps_points)
-            pc = pc.voxel_down_sample(voxel)
-        num_voxels = len(pc.points)
-        xyz, m = _from_open3d(pc)
+            voxel *= math.sqrt(len(means) / self.max_fps_points)
+            means, frac = voxel_means(means, frac, voxel)
+        num_voxels = len(means)
         if num_voxels > self.num_points:
-            idx = farthest_point_indices(np.asarray(pc.points), self.num_points)
-            xyz, m = xyz[idx], m[idx]
+            idx = farthest_point_indices(means, self.num_points)
+            means, frac = means[idx], frac[idx]
+        xyz, m = means, frac >= 0.5
         cloud = np.empty((len(xyz), 4), dtype=np.float32)
         cloud[:, :3] = xyz
         cloud[:, 3] = m
@@ -337,25 +342,3 @@ def _check_voxel(voxel_size: float) -> float:
     if not voxel_size > 0:
         raise ValueError(f"voxel_size must be > 0 m, got {voxel_size}")
     return float(voxel_size)
-
-
-def _to_open3d(points: np.ndarray, mask: np.ndarray) -> o3d.geometry.PointCloud:
-    points = np.asarray(points, dtype=np.float64)
-    mask = np.asarray(mask)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (P, 3), got {points.shape}")
-    if mask.shape != (len(points),):
-        raise ValueError(f"mask must have shape ({len(points)},), got {mask.shape}")
-    colours = np.zeros((len(points), 3))
-    colours[:, 0] = mask
-    pc = o3d.geometry.PointCloud()
-    pc.points = o3d.utility.Vector3dVector(np.ascontiguousarray(points))
-    pc.colors = o3d.utility.Vector3dVector(colours)
-    return pc
-
-
-def _from_open3d(pc: o3d.geometry.PointCloud) -> tuple[np.ndarray, np.ndarray]:
-    """(V, 3) float32 points and (V,) bool mask (colour channel 0 re-thresholded at 0.5)."""
-    points = np.asarray(pc.points, dtype=np.float32)
-    mask = np.asarray(pc.colors)[:, 0] >= 0.5
-    return points, mask

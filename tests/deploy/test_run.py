@@ -265,12 +265,12 @@ def test_a_signal_before_the_loop_starts_still_ends_with_a_bag(student_path, tmp
     import pipeline.deploy.run as run_mod
     from pipeline.interrupt import Interrupted
 
-    class SignalledRig(run_mod.SimRig):
+    class SignalledRig(run_mod.RemoteSimRig):  # the dry run's default rig
         def __init__(self, *a, **kw):
             os.kill(os.getpid(), signal.SIGTERM)
             super().__init__(*a, **kw)
 
-    monkeypatch.setattr(run_mod, "SimRig", SignalledRig)
+    monkeypatch.setattr(run_mod, "RemoteSimRig", SignalledRig)
     out = tmp_path / "run"
     cfg = DeployConfig(dry_run=True, student=student_path, max_steps=50, out=out)
     with pytest.raises(Interrupted, match="SIGTERM: deploy stopped after") as e:

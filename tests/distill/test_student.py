@@ -14,7 +14,7 @@ from pipeline.distill.student import (
     load_student,
     save_student,
 )
-from pipeline.distill.train import DistillConfig, check_features, train_student
+from pipeline.distill.train import DistillConfig, check_features, dataset_task, train_student
 
 
 def test_encoder_ignores_the_order_of_points():
@@ -128,6 +128,17 @@ def test_cli_distill_runs_end_to_end(tiny_dataset, tmp_path, capsys):
             "--eval-episodes", "2", "--eval-envs", "2", "--no-progress", "--threads", "1",
         ]
     )  # fmt: skip
+    # A given student and teacher need no dataset: the task is the student's.
+    _, teacher = dataset_task(tiny_dataset)
+    args = ["distill", "--eval-only", "--student", str(out / "student.safetensors"),
+            "--out", str(tmp_path / "ev"), "--eval-episodes", "2", "--eval-envs", "2",
+            "--no-progress", "--threads", "1"]  # fmt: skip
+    with pytest.raises(ValueError, match="needs --teacher"):
+        main(args)
+    main([*args, "--teacher", str(teacher)])
+    again = json.loads((tmp_path / "ev" / "eval.json").read_text())
+    assert again["student_success"] == ev["student_success"]
+    assert again["teacher_success"] == ev["teacher_success"]
 
 
 def test_dagger_round_labels_student_rollouts_and_retrains(tiny_dataset, tmp_path, capsys):

@@ -18,6 +18,7 @@ from pipeline.perception import (
     target_geom_ids,
 )
 from pipeline.perception.fps import farthest_point_indices
+from pipeline.perception.voxel import voxel_means
 from pipeline.sim.tasks import make_task
 
 
@@ -59,9 +60,10 @@ def test_any_grid_gives_the_same_points(cells):
     assert np.array_equal(farthest_point_indices(points, 300, cells=cells), want)
 
 
-def test_on_rendered_scenes_the_builder_keeps_open3d_points():
-    """The deploy and collection path: the cloud builder's FPS on rendered singulation views
-    gives the rows Open3D's FPS gave (the datasets so far were built with it)."""
+def test_on_rendered_scenes_the_builder_is_open3d_voxels_then_open3d_fps():
+    """The deploy and collection path on rendered singulation views: the builder's voxels are
+    Open3D's (bit-identical means, in first-point order) and its rows are the ones Open3D's FPS
+    keeps from them."""
     rig = default_rig()
     task = make_task("singulation")
     model = task.model
@@ -75,18 +77,39 @@ def test_on_rendered_scenes_the_builder_keeps_open3d_points():
         masks = [mask_fn(f) for f in frames]
         built = builder.build(frames, masks)
         assert built.num_voxels > builder.num_points  # FPS did choose
-        # The reference: the same voxels, Open3D's FPS.
         pts, m = builder.crop_points(frames, masks)
-        pc = o3d.geometry.PointCloud()
-        pc.points = o3d.utility.Vector3dVector(pts.astype(np.float64))
-        pc.colors = o3d.utility.Vector3dVector(np.c_[m, np.zeros((len(m), 2))].astype(float))
-        pc = pc.voxel_down_sample(builder.voxel_size)
+        mine, frac = voxel_means(pts.astype(np.float64), m.astype(np.float64), builder.voxel_size)
+        ref = open3d_voxels(pts, m, builder.voxel_size)
+        np.testing.assert_array_equal(sorted_rows(np.c_[mine, frac]), sorted_rows(ref))
         if built.voxel_size != builder.voxel_size:  # the builder's second, coarser pass
-            pc = pc.voxel_down_sample(built.voxel_size)
-        assert len(pc.points) == built.num_voxels
-        ref = pc.farthest_point_down_sample(builder.num_points)
-        want = np.c_[np.asarray(ref.points), np.asarray(ref.colors)[:, 0] >= 0.5]
+            mine, frac = voxel_means(mine, frac, built.voxel_size)
+            ref = open3d_voxels(
+                *voxel_means(pts.astype(float), m.astype(float), builder.voxel_size),
+                built.voxel_size,
+            )
+            np.testing.assert_array_equal(sorted_rows(np.c_[mine, frac]), sorted_rows(ref))
+        assert len(mine) == built.num_voxels
+        pc = o3d.geometry.PointCloud()
+        pc.points = o3d.utility.Vector3dVector(mine)
+        pc.colors = o3d.utility.Vector3dVector(np.c_[frac, np.zeros((len(frac), 2))])
+        out = pc.farthest_point_down_sample(builder.num_points)
+        want = np.c_[np.asarray(out.points), np.asarray(out.colors)[:, 0] >= 0.5]
         np.testing.assert_array_equal(built.points, want.astype(np.float32))
+
+
+def open3d_voxels(points: np.ndarray, values: np.ndarray, voxel: float) -> np.ndarray:
+    """(V, 4) Open3D's voxel means and mean values (as colour channel 0), in its order."""
+    pc = o3d.geometry.PointCloud()
+    pc.points = o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64))
+    colours = np.zeros((len(points), 3))
+    colours[:, 0] = values
+    pc.colors = o3d.utility.Vector3dVector(colours)
+    pc = pc.voxel_down_sample(voxel)
+    return np.c_[np.asarray(pc.points), np.asarray(pc.colors)[:, 0]]
+
+
+def sorted_rows(a: np.ndarray) -> np.ndarray:
+    return a[np.lexsort(a.T[::-1])]
 
 
 def test_few_points_are_all_kept_and_bad_input_is_named():
