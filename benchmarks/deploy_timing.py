@@ -6,11 +6,14 @@ the tick period (mean, p99 deviation from 100 ms), the sensor-to-action latency 
 the newest frame used -> send, p50 / p99), what the loop itself adds (frame arrival -> send,
 tick -> send), overruns and holds. Writes data/benchmarks/deploy_timing.json.
 
-Targets on the 2-core dev machine: p99 period deviation <= 2 ms, p99 sensor-to-action latency
-<= 30 ms, no overruns. The latency includes the simulated cameras' transport delay (15-35 ms
-by default, `--camera-delay-ms`), which no loop can remove. The loop's phase lock (default)
-ticks just after the slowest delivery; `--variants default,free_phase` compares it with a
-free-running phase (which adds up to one 33 ms frame period of waiting): see `floor`.
+Targets (issue 21) on the 2-core dev machine: the loop's own work (tick -> send) p99 <= 10 ms,
+p99 period deviation <= 1 ms, no overruns. The sensor-to-action latency also includes the
+simulated cameras' transport delay (15-35 ms by default, `--camera-delay-ms`), which no loop
+can remove; it is reported, split into camera delay, wait and loop work. The rig runs in its
+own process as in the dry run (`--variants default,in_process_rig` compares the old threads).
+The loop's phase lock (default) ticks just after the slowest delivery; `--variants
+default,free_phase` compares it with a free-running phase (which adds up to one 33 ms frame
+period of waiting): see `floor`.
 """
 
 from __future__ import annotations
@@ -56,6 +59,9 @@ VARIANTS = {
     "free_phase": {"phase_lock": False},  # ticks at a random phase of the camera stream
     "lock_late": {"phase_margin_s": 0.008},  # phase-locked 6 ms later than the default
     "gc_unfrozen": {"freeze_gc": False},  # Python's garbage collector as it comes
+    # The rig's physics and camera threads inside the loop's process (before issue 21's
+    # separate rig process): they then share its interpreter lock.
+    "in_process_rig": {"sim": {"separate_process": False}},
 }
 
 
@@ -68,8 +74,11 @@ def run(seconds: float, student: Path, tmp: Path, name: str, args: argparse.Name
         stop_on_success=False,
         out=tmp / name,
         record=not args.no_record,
-        sim=SimRigConfig(camera=CameraTiming(delay_min_s=lo * 1e-3, delay_max_s=hi * 1e-3)),
-        tuning=LoopTuning(**VARIANTS[name]),
+        sim=SimRigConfig(
+            camera=CameraTiming(delay_min_s=lo * 1e-3, delay_max_s=hi * 1e-3),
+            **VARIANTS[name].get("sim", {}),
+        ),
+        tuning=LoopTuning(**{k: v for k, v in VARIANTS[name].items() if k != "sim"}),
     )
     return run_deploy(cfg)
 

@@ -10,9 +10,11 @@ interfaces a hardware rig gives:
 - the robot is the same `ArmHandRobot` (training controller, safety layer) in the loop's
   process, on a `RemoteJointDriver`: joint readings come from shared memory, which the child's
   physics thread refreshes after every catch-up (every `physics_wake_s`, 5 ms: a real servo
-  bus's rate); a command's read-compute-write (`JointDriver.atomic`) pauses the child's world
-  for its few milliseconds, so the controller sees the state its targets act on, as in
-  `SimRig`, and a replay still lands every command on its control boundary;
+  bus's rate), and commands go down a pipe without waiting, as on hardware: the student's
+  targets act on readings up to a few milliseconds old. A replay must reproduce its recording
+  to the last bit, so after `prepare_replay` each command's read-compute-write
+  (`JointDriver.atomic`) pauses the child's world instead: the controller then sees the state
+  its targets act on, as in `SimRig`, at the cost of one round trip per command;
 - each camera's frames come through a pipe of their own at their delivery time, into a
   `RemoteCamera` whose `latest()` the loop polls as it polls a D435;
 - the episode's outcome, replay set-up and replay report are calls answered by the child.
@@ -268,7 +270,8 @@ class RemoteJointDriver(JointDriver):
         self.rig._send("write", self.robot, np.asarray(targets, dtype=np.float64).copy())
 
     def atomic(self) -> contextlib.AbstractContextManager[Any]:
-        return self.rig._paused()
+        """A replay's commands pause the rig's world; a student's do not (as on hardware)."""
+        return self.rig._paused() if self.rig.exact_commands else contextlib.nullcontext()
 
 
 class RemoteSimRig:
@@ -301,6 +304,8 @@ class RemoteSimRig:
         self._frame_ends: list[tuple[Connection, Connection]] = []
         self._proc: Any = None
         self._rpc = threading.RLock()  # one request (or one pause) at a time
+        # Commands read and write with the world paused (set by `prepare_replay`).
+        self.exact_commands = False
         self._pause_owner: int | None = None
         self._pause_readings: list[JointState] | None = None
         self.cameras: list[RemoteCamera] = []
@@ -474,6 +479,7 @@ class RemoteSimRig:
                 "another task?)"
             )
         self._call("prepare_replay", episode)
+        self.exact_commands = True
         self.robot.reanchor()  # the controller starts from the recorded joints
 
     def replay_report(self, episode: Any) -> dict[str, Any]:
