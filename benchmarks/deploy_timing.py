@@ -62,6 +62,10 @@ VARIANTS = {
     # The rig's physics and camera threads inside the loop's process (before issue 21's
     # separate rig process): they then share its interpreter lock.
     "in_process_rig": {"sim": {"separate_process": False}},
+    # The student's per-frame encoder as torch's module, not the in-memory ONNX graph.
+    "torch_encoder": {"deploy": {"encoder": "torch"}},
+    # Both: the loop as it was before issue 21's last changes.
+    "before": {"sim": {"separate_process": False}, "deploy": {"encoder": "torch"}},
 }
 
 
@@ -78,7 +82,10 @@ def run(seconds: float, student: Path, tmp: Path, name: str, args: argparse.Name
             camera=CameraTiming(delay_min_s=lo * 1e-3, delay_max_s=hi * 1e-3),
             **VARIANTS[name].get("sim", {}),
         ),
-        tuning=LoopTuning(**{k: v for k, v in VARIANTS[name].items() if k != "sim"}),
+        tuning=LoopTuning(
+            **{k: v for k, v in VARIANTS[name].items() if k not in ("sim", "deploy")}
+        ),
+        **VARIANTS[name].get("deploy", {}),
     )
     return run_deploy(cfg)
 

@@ -310,16 +310,34 @@ class PolicySource(ActionSource):
     A frame's PointNet features are computed once: the history of the next tick holds the
     same frame again, and its features are taken from the previous tick (matched by the
     frame's values, so a repeated or replaced frame is never mixed up). This halves the
-    inference time at a two-frame history. An ONNX student has no separate encoder and runs
-    the whole graph each tick.
+    inference time at a two-frame history. `encoder="onnx"` (the deploy default) runs that
+    per-frame encoder and the head as in-memory ONNX Runtime graphs of the same weights
+    (`OnnxStudentParts`: two calls without the interpreter lock); "torch" runs the module.
+    An ONNX student (`--runtime onnx`) has no separate encoder and runs its whole graph each
+    tick.
     """
 
     name = "student"
 
-    def __init__(self, student: Student):
+    def __init__(self, student: Student, encoder: str = "torch", threads: int = 1):
+        if encoder not in ("torch", "onnx"):
+            raise ValueError(f"encoder must be 'torch' or 'onnx', got {encoder!r}")
         self.student = student.eval()
         self.cached = hasattr(student, "encode")
+        self.encoder = encoder if self.cached else "graph"
+        # The per-frame encoder and the head: the torch module's, or its in-memory ONNX twins.
+        self._parts: Any = student
+        if self.cached and encoder == "onnx":
+            from pipeline.distill.export import OnnxStudentParts
+
+            self._parts = OnnxStudentParts(student, threads=threads)
         self._frames: list[tuple[torch.Tensor, torch.Tensor]] = []  # (cloud, features)
+
+    def _encode(self, cloud: torch.Tensor) -> torch.Tensor:
+        if self._parts is not self.student:
+            return self._parts.encode(cloud)
+        with torch.no_grad():
+            return self.student.encode(cloud[None])[0]
 
     def reset(self) -> None:
         self._frames = []
@@ -337,12 +355,11 @@ class PolicySource(ActionSource):
         for cloud in points:
             f = next((f for seen, f in known if seen is cloud or torch.equal(seen, cloud)), None)
             if f is None:  # a new frame (an episode's first fills every slot: encoded once)
-                with torch.no_grad():
-                    f = self.student.encode(cloud[None])[0]
+                f = self._encode(cloud)
                 known.append((cloud, f))
             features.append(f)
         self._frames = list(zip(points, features, strict=True))
-        action = self.student.act_from_features(torch.stack(features), proprio)
+        action = self._parts.act_from_features(torch.stack(features), proprio)
         return action.numpy().astype(np.float64)
 
 

@@ -53,6 +53,10 @@ class DeployConfig:
     # torch: the safetensors checkpoint; onnx: the `pipeline export` graph beside it (a
     # --student ending in .onnx implies it), run by ONNX Runtime.
     runtime: Literal["torch", "onnx"] = "torch"
+    # The torch runtime's per-frame PointNet encoder: an in-memory ONNX Runtime graph of the
+    # same weights (one call without the interpreter lock, about 1 ms sooner per tick on the
+    # 2-core machine), or the torch module itself.
+    encoder: Literal["onnx", "torch"] = "onnx"
     students_root: Path = Path("data/students")
     replay: Path | None = None  # a LeRobot dataset: send its episode's actions, not the student's
     episode: int = 0  # which episode of --replay
@@ -147,7 +151,11 @@ def _student_source(cfg: DeployConfig, task: Task) -> tuple[PolicySource, Path, 
             f"{path} maps {c.proprio_dim} joints to {c.action_dim} actions; the xArm + LEAP rig "
             f"on {task.name!r} needs {task.proprio_dim} -> {task.action_dim}"
         )
-    return PolicySource(student), path, c.history
+    return _policy(student, cfg), path, c.history
+
+
+def _policy(student: Any, cfg: DeployConfig) -> PolicySource:
+    return PolicySource(student, encoder=cfg.encoder, threads=cfg.tuning.torch_threads)
 
 
 def run_deploy(
@@ -186,7 +194,7 @@ def _deploy(
         episode = load_episode(cfg.replay, cfg.episode)
         source = ReplaySource(episode)
     elif student is not None:
-        source, history = PolicySource(student), student.cfg.history
+        source, history = _policy(student, cfg), student.cfg.history
     else:
         source, student_path, history = _student_source(cfg, task)
     episode_ticks = len(episode) if episode is not None else task.cfg.episode_steps

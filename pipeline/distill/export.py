@@ -138,6 +138,98 @@ class OnnxStudent:
         return t[0] if single else t
 
 
+class _EncoderGraph(nn.Module):
+    def __init__(self, student: Student):
+        super().__init__()
+        self.student = student
+
+    def forward(self, cloud: torch.Tensor) -> torch.Tensor:
+        return self.student.encode(cloud)
+
+
+class _HeadGraph(nn.Module):
+    def __init__(self, student: Student):
+        super().__init__()
+        self.student = student
+
+    def forward(self, features: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        s = self.student
+        return s.denormalize(s.decide(features, proprio)).clamp(-1.0, 1.0)
+
+
+class OnnxStudentParts:
+    """A student's two deploy-time steps as ONNX Runtime sessions built in memory: the
+    per-frame PointNet encoder (normalisation inside; (P, 4) cloud -> (D,) features) and the
+    head ((H, D) features + (H, J) proprio -> (A,) action in [-1, 1]).
+
+    The deploy loop encodes one new frame per tick and keeps the older frame's features
+    (`PolicySource`); torch runs the two as a few dozen calls, each taking the interpreter lock
+    back from the loop's other threads, ONNX Runtime as two calls without it (the encoder alone:
+    1.25-2.2 against 2.0-4.4 ms per frame on one core of the 2-core machine, warm to cold).
+    Built from the torch module (nothing written to disk) and checked against it on a random
+    observation: `ValueError` if they differ by more than `tol`.
+    """
+
+    def __init__(self, student: Student, threads: int = 1, tol: float = 1e-4):
+        import onnxruntime as ort
+
+        student = student.eval()
+        c = student.cfg
+        gen = torch.Generator().manual_seed(0)
+        cloud = torch.rand(1, c.num_points, 4, generator=gen)
+        cloud[..., :3] = cloud[..., :3] * 0.6 + torch.tensor([0.3, -0.3, 0.05])
+        with torch.no_grad():
+            feats = student.encode(cloud).expand(1, c.history, -1).contiguous()
+        proprio = torch.rand(1, c.history, c.proprio_dim, generator=gen) - 0.5
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = max(1, threads)
+        opts.inter_op_num_threads = 1
+
+        def session(graph: nn.Module, inputs: tuple, names: list[str], out: str):
+            import io
+
+            buf = io.BytesIO()
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # the tracer's notes on constant shapes
+                torch.onnx.export(
+                    graph, inputs, buf, input_names=names, output_names=[out],
+                    opset_version=OPSET, dynamo=False,
+                )  # fmt: skip
+            return ort.InferenceSession(
+                buf.getvalue(), sess_options=opts, providers=["CPUExecutionProvider"]
+            )
+
+        self._encoder = session(_EncoderGraph(student), (cloud,), ["cloud"], "features")
+        self._head = session(
+            _HeadGraph(student), (feats, proprio), ["features", "proprio"], "action"
+        )
+        self.cfg = c
+        with torch.no_grad():
+            want_f = student.encode(cloud)[0]
+            want_a = student.act_from_features(feats[0], proprio[0])
+        err = max(
+            float((self.encode(cloud[0]) - want_f).abs().max()),
+            float((self.act_from_features(feats[0], proprio[0]) - want_a).abs().max()),
+        )
+        if not err <= tol:
+            raise ValueError(f"the ONNX student parts are {err:.2e} off torch's (tol {tol:g})")
+
+    def encode(self, cloud: torch.Tensor) -> torch.Tensor:
+        """(P, 4) raw cloud -> (D,) features."""
+        p = np.asarray(cloud, dtype=np.float32)
+        if p.shape != (self.cfg.num_points, 4):
+            raise ValueError(f"encoder expects a ({self.cfg.num_points}, 4) cloud, got {p.shape}")
+        (out,) = self._encoder.run(["features"], {"cloud": p[None]})
+        return torch.from_numpy(out[0])
+
+    def act_from_features(self, features: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """(H, D) features and (H, J) raw proprio -> (A,) action in [-1, 1]."""
+        f = np.asarray(features, dtype=np.float32)[None]
+        q = np.asarray(proprio, dtype=np.float32)[None]
+        (out,) = self._head.run(["action"], {"features": f, "proprio": q})
+        return torch.from_numpy(out[0])
+
+
 # ----- the command ----------------------------------------------------------------------------
 
 

@@ -52,19 +52,22 @@ def test_history_pads_with_the_first_frame():
     assert p1[0].sum() == 0 and p1[1].sum() == 20
 
 
-def test_the_deploy_source_reuses_each_frames_features_and_acts_as_the_student(monkeypatch):
+@pytest.mark.parametrize("encoder", ["torch", "onnx"])
+def test_the_deploy_source_reuses_each_frames_features_and_acts_as_the_student(encoder):
     """PolicySource encodes each new frame once (the history's older frame comes from the
-    previous tick) and its actions are the student's on the whole history."""
+    previous tick), with torch or with the in-memory ONNX encoder, and its actions are the
+    student's on the whole history."""
     from pipeline.deploy.loop import PolicySource
 
     torch.manual_seed(0)
     model = Student().eval()
     reference = Student().eval()
     reference.load_state_dict(model.state_dict())
-    source = PolicySource(model)
+    source = PolicySource(model, encoder=encoder)
+    assert source.encoder == encoder
     encoded = []
-    encode = model.encode
-    monkeypatch.setattr(model, "encode", lambda p: encoded.append(len(p)) or encode(p))
+    encode = source._encode
+    source._encode = lambda p: encoded.append(p.shape) or encode(p)
     history = ObservationHistory(2)
     clouds = [torch.rand(1024, 4) for _ in range(4)]
     clouds.insert(2, clouds[1].clone())  # a repeated frame (a camera that did not update)
@@ -78,7 +81,7 @@ def test_the_deploy_source_reuses_each_frames_features_and_acts_as_the_student(m
         assert got.shape == (22,) and abs(got - want).max() < 1e-5
     # First frame once (it fills both slots), then one per tick, none for the repeat, and
     # after the reset the new first frame once.
-    assert encoded == [1, 1, 1, 1]
+    assert encoded == [(1024, 4)] * 4
 
 
 def test_overfitting_a_tiny_dataset_cuts_the_loss_tenfold(tiny_dataset, tmp_path):
