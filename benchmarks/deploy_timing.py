@@ -69,14 +69,15 @@ VARIANTS = {
 }
 
 
-def run(seconds: float, student: Path, tmp: Path, name: str, args: argparse.Namespace) -> dict:
+def run(seconds: float, student: Path, tmp: Path, key: str, args: argparse.Namespace) -> dict:
     lo, hi = args.camera_delay_ms
+    name = key.split("#")[0]
     cfg = DeployConfig(
         dry_run=True,
         student=student,
         duration_s=seconds,
         stop_on_success=False,
-        out=tmp / name,
+        out=tmp / key.replace("#", "_run"),
         record=not args.no_record,
         sim=SimRigConfig(
             camera=CameraTiming(delay_min_s=lo * 1e-3, delay_max_s=hi * 1e-3),
@@ -99,6 +100,7 @@ def main() -> None:
         "--variants", default="default", help=f"comma-separated, of: {', '.join(VARIANTS)}"
     )
     ap.add_argument("--no-record", action="store_true", help="skip the ROS 2 bag")
+    ap.add_argument("--repeats", type=int, default=1, help="runs of each variant, alternating")
     ap.add_argument("--out", default="data/benchmarks/deploy_timing.json")
     args = ap.parse_args()
 
@@ -111,17 +113,20 @@ def main() -> None:
         unknown = [n for n in names if n not in VARIANTS]
         if unknown:
             raise SystemExit(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
-        for name in names:
-            summary = run(args.seconds, path, tmp, name, args)
-            results[name] = {
-                "timing": summary["timing"],
-                "bag_messages": summary["bag_messages"],
-                "outcome": summary["outcome"],
-            }
+        # Repeats alternate the variants, so that a noisy spell of the host falls on all.
+        for rep in range(args.repeats):
+            for name in names:
+                key = name if args.repeats == 1 else f"{name}#{rep + 1}"
+                summary = run(args.seconds, path, tmp, key, args)
+                results[key] = {
+                    "timing": summary["timing"],
+                    "bag_messages": summary["bag_messages"],
+                    "outcome": summary["outcome"],
+                }
     load_after = os.getloadavg()
 
     lo, hi = args.camera_delay_ms
-    t = results[names[0]]["timing"]
+    t = results[next(iter(results))]["timing"]
     met = {k: bool(t[k] is not None and t[k] <= v) for k, v in TARGETS.items()}
     report = {
         "seconds": args.seconds,
