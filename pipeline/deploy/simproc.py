@@ -99,6 +99,9 @@ def _child_main(
     os._exit(0)
 
 
+NO_REPLY = ("write", "resume")  # requests the parent does not wait for
+
+
 class _Server:
     """The child's side: the rig's threads run; one thread answers the parent's requests."""
 
@@ -108,6 +111,7 @@ class _Server:
         self.state = np.frombuffer(shared, dtype=np.float64)
         self.drivers = [SimJointDriver(rig, k) for k in range(len(rig._indices))]
         self.paused = False
+        self.failed: str | None = None  # traceback of a failed request without a reply
         for cam, conn in zip(rig.cameras, frames, strict=True):
             cam.on_deliver = self._sender(conn)
         rig.after_advance = self.publish
@@ -160,7 +164,11 @@ class _Server:
                     reply = self.handle(op, args)
                 except BaseException:
                     reply = ("error", traceback.format_exc())
+                    if op in NO_REPLY:  # nobody waits for this one: the next request says it
+                        self.failed, reply = reply[1], None
                 if reply is not None:
+                    if self.failed is not None:  # a fire-and-forget request failed before
+                        reply, self.failed = ("error", self.failed), None
                     self.cmd.send(reply)
         finally:
             if self.paused:

@@ -60,9 +60,14 @@ def test_the_rig_process_serves_joints_frames_commands_and_the_outcome():
         os.kill(pid, 0)  # gone, not a zombie left behind
 
 
-def test_a_dead_rig_process_is_named_and_nothing_hangs():
+def test_a_failed_command_and_a_dead_rig_process_are_named_and_nothing_hangs():
     rig = RemoteSimRig("singulation", SimRigConfig(camera_noise=False))
     rig.start()
+    # A command is not answered; its failure in the rig's process comes with the next answer.
+    rig.robot.driver.write(np.zeros(5))
+    with pytest.raises(RigProcessError, match="broadcast"):
+        rig.outcome()
+    assert rig.outcome().control_steps >= 0  # and the rig serves on
     os.kill(rig._proc.pid, signal.SIGKILL)
     rig._proc.join(5.0)
     with pytest.raises(RigProcessError, match=r"died|gone"):
