@@ -62,10 +62,16 @@ VARIANTS = {
     # The rig's physics and camera threads inside the loop's process (before issue 21's
     # separate rig process): they then share its interpreter lock.
     "in_process_rig": {"sim": {"separate_process": False}},
+    # Masks and cropped views made in the tick that uses a frame, not when it arrives.
+    "no_prepare": {"prepare_frames": False},
     # The student's per-frame encoder as torch's module, not the in-memory ONNX graph.
     "torch_encoder": {"deploy": {"encoder": "torch"}},
     # Both: the loop as it was before issue 21's last changes.
-    "before": {"sim": {"separate_process": False}, "deploy": {"encoder": "torch"}},
+    "before": {
+        "sim": {"separate_process": False},
+        "deploy": {"encoder": "torch"},
+        "prepare_frames": False,
+    },
 }
 
 

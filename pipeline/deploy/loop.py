@@ -108,10 +108,19 @@ class SensorPoller:
     A source that raises is reported in `errors` (and stops being fresh, so the loop holds).
     """
 
-    def __init__(self, sources: Sequence[tuple[SensorBuffer, Source]], rate_hz: float = 200.0):
+    def __init__(
+        self,
+        sources: Sequence[tuple[SensorBuffer, Source]],
+        rate_hz: float = 200.0,
+        on_new: Callable[[str, Any], None] | None = None,
+    ):
+        """on_new(buffer name, value): called with each new sample, in the polling thread
+        (the loop prepares a frame's view there); its errors are ignored (the tick that uses
+        the sample meets them again)."""
         if not rate_hz > 0:
             raise ValueError(f"poll rate must be > 0, got {rate_hz}")
         self.sources = list(sources)
+        self.on_new = on_new
         self.period = 1.0 / rate_hz
         self.errors: dict[str, str] = {}
         self._stop = threading.Event()
@@ -125,8 +134,9 @@ class SensorPoller:
             except Exception as e:  # a driver error must not kill the loop: it goes stale
                 self.errors[buf.name] = f"{type(e).__name__}: {e}"
                 continue
-            if got is not None:
-                buf.push(got[0], got[1])
+            if got is not None and buf.push(got[0], got[1]) and self.on_new is not None:
+                with contextlib.suppress(Exception):
+                    self.on_new(buf.name, got[1])
 
     def _run(self) -> None:
         while not self._stop.wait(self.period):
@@ -396,6 +406,9 @@ class LoopTuning:
     # has imported (torch, LeRobot, Open3D: ~0.5 M objects, 200 ms on the 2-core machine) and
     # hold the GIL meanwhile: a tick that lands on one is a tenth of a second late.
     freeze_gc: bool = True
+    # Make each frame's target mask and cropped view when it arrives (in the polling thread),
+    # not in the tick that uses it: about 0.8 ms less work per tick with two cameras.
+    prepare_frames: bool = True
 
     def __post_init__(self) -> None:
         if not self.phase_lock_s > 0 or self.phase_margin_s < 0:
@@ -572,7 +585,30 @@ class ControlLoop:
             [(self.joints, joint_source(robot))]
             + [(self.frames[c.name], camera_source(c)) for c in self.cameras],
             cfg.tuning.poll_hz,
+            on_new=self._arrived,
         )
+        # A frame's target mask, made once per frame (by frame identity; the newest few kept).
+        self._masks: dict[int, tuple[Frame, np.ndarray]] = {}
+        self._masks_lock = threading.Lock()
+
+    def _mask_of(self, frame: Frame) -> np.ndarray:
+        with self._masks_lock:
+            got = self._masks.get(id(frame))
+        if got is not None and got[0] is frame:
+            return got[1]
+        mask = self.mask(frame)
+        with self._masks_lock:
+            self._masks[id(frame)] = (frame, mask)
+            while len(self._masks) > 2 * len(self.cameras) + 2:
+                del self._masks[next(iter(self._masks))]
+        return mask
+
+    def _arrived(self, name: str, value: Any) -> None:
+        """A new sample reached its buffer: a frame's mask and cropped view are made now, in
+        the polling thread, rather than in the tick that uses the frame."""
+        prepare = getattr(self.builder, "prepare", None)  # (stand-in builders may lack it)
+        if name in self.frames and self.cfg.tuning.prepare_frames and prepare is not None:
+            prepare(value, self._mask_of(value))
 
     def request_stop(self, reason: str) -> None:
         """End the run after the current tick (safe to call from a signal handler)."""
@@ -719,7 +755,7 @@ class ControlLoop:
             return rec, True
         # Phase: observation, with the perception code of training.
         try:
-            built = self.builder.build(used, [self.mask(f) for f in used])
+            built = self.builder.build(used, [self._mask_of(f) for f in used])
         except EmptyPointCloudError as e:
             if rec.sent is not None:  # sent already: record the tick without a cloud
                 self._finish(rec, joint.value, None, used)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -46,6 +47,7 @@ DEFAULT_NUM_POINTS = 1024
 # FPS input cap: 4096 -> 1024 takes ~2 ms on one core (fps.py; Open3D 10-12 ms); 4x the output
 # keeps FPS's even spread.
 DEFAULT_MAX_FPS_POINTS = 4096
+PREPARED = 8  # views `PointCloudBuilder.prepare` keeps (half a second of two 30 Hz cameras)
 
 
 class EmptyPointCloudError(ValueError):
@@ -190,6 +192,26 @@ class PointCloudBuilder:
         self._low = rig.workspace_min.astype(np.float32)
         self._high = rig.workspace_max.astype(np.float32)
         self._views: dict[tuple[str, int, int], _View] = {}
+        # Views cropped ahead of `build` (`prepare`), by frame: (frame, mask, result).
+        self._prepared: dict[int, tuple[Frame, np.ndarray | None, tuple]] = {}
+        self._prepared_lock = threading.Lock()
+
+    def prepare(self, frame: Frame, mask: np.ndarray | None = None) -> None:
+        """Back-project and crop one view now (a deploy loop does it when the frame arrives),
+        so that a later `build` given this same frame and mask object reuses the result.
+        The newest `PREPARED` views are kept."""
+        part = self._crop_view(frame, mask)
+        with self._prepared_lock:
+            self._prepared[id(frame)] = (frame, mask, part)
+            while len(self._prepared) > PREPARED:
+                del self._prepared[next(iter(self._prepared))]
+
+    def _view_points(self, frame: Frame, mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        with self._prepared_lock:
+            got = self._prepared.get(id(frame))
+        if got is not None and got[0] is frame and got[1] is mask:
+            return got[2]
+        return self._crop_view(frame, mask)
 
     def __call__(
         self, frames: Sequence[Frame], masks: Sequence[np.ndarray | None] | None = None
@@ -213,8 +235,9 @@ class PointCloudBuilder:
         if len(set(names)) != len(names):
             raise ValueError(f"one frame per camera expected, got cameras {names}")
 
-        # Phase: back-project, transform and crop each view (dense, vectorised, float32).
-        parts = [self._crop_view(f, m) for f, m in zip(frames, masks, strict=True)]
+        # Phase: back-project, transform and crop each view (dense, vectorised, float32), or
+        # take what `prepare` did when the frame arrived.
+        parts = [self._view_points(f, m) for f, m in zip(frames, masks, strict=True)]
         total = sum(len(p[0]) for p in parts)
         if total == 0:
             counts = ", ".join(f"{f.camera}: {int((f.depth > 0).sum())} valid" for f in frames)

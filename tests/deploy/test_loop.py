@@ -295,6 +295,41 @@ def make_loop(cameras, source, robot=None, sink=None, **cfg) -> ControlLoop:
     )
 
 
+class PreparingBuilder(FakeBuilder):
+    """Records which frames were prepared (and with which mask) and which were built."""
+
+    def __init__(self):
+        self.prepared: dict[int, tuple[Frame, np.ndarray, str]] = {}
+        self.built_prepared: list[bool] = []
+
+    def prepare(self, frame, mask) -> None:
+        self.prepared[id(frame)] = (frame, mask, threading.current_thread().name)
+
+    def build(self, frames, masks) -> FakeCloud:
+        for f, m in zip(frames, masks, strict=True):
+            got = self.prepared.get(id(f))
+            self.built_prepared.append(got is not None and got[0] is f and got[1] is m)
+        return super().build(frames, masks)
+
+
+def test_frames_are_masked_and_prepared_when_they_arrive_not_in_the_tick():
+    cams = [FakeCamera("left"), FakeCamera("right")]
+    builder = PreparingBuilder()
+    masks = []
+    loop = ControlLoop(
+        LoopConfig(rate_hz=20.0, max_steps=8, tuning=LoopTuning(phase_lock=False)),
+        FakeRobot(), cams, ZeroSource(), builder,  # type: ignore[arg-type]
+        lambda f: masks.append(f) or np.zeros(f.shape, bool),
+    )  # fmt: skip
+    result = loop.run()
+    assert len(result.records) == 8 and all(r.sent is not None for r in result.records)
+    # Every frame a tick used came prepared with the mask the tick used: one mask per frame.
+    assert len(builder.built_prepared) == 16 and all(builder.built_prepared)
+    assert len(masks) == len({id(f) for f in masks})
+    threads = {t for _, _, t in builder.prepared.values()}
+    assert "sensor-poller" in threads  # (the tick's own poll may take some too)
+
+
 def test_a_stale_camera_makes_the_loop_hold_and_report_it():
     cams = [FakeCamera("left"), FakeCamera("right")]
     robot, sink = FakeRobot(), ListSink()

@@ -102,6 +102,32 @@ def test_builder_crop_equals_backproject_transform_crop():
     np.testing.assert_array_equal(got_mask, mask.reshape(-1)[index][keep])
 
 
+def test_a_prepared_view_is_reused_by_build_for_the_same_frame_and_mask(monkeypatch):
+    """`prepare` (the deploy loop calls it when a frame arrives) does the view's crop once;
+    `build` reuses it for that frame and mask object only, with the same cloud."""
+    rng = np.random.default_rng(3)
+    ext = Extrinsics.look_at((0.2, 0.1, 1.0), (0.0, 0.0, 0.0))
+    rig = RigCalibration(
+        (CameraCalibration("cam", INTR, ext),), np.array([-0.3, -0.25, -0.05]),
+        np.array([0.3, 0.25, 0.4]),
+    )  # fmt: skip
+    depth = (0.7 + 0.6 * rng.random((INTR.height, INTR.width))).astype(np.float32)
+    frame, mask = Frame(depth, 0.0, "cam"), rng.random(depth.shape) < 0.3
+    want = PointCloudBuilder(rig, num_points=256, max_fps_points=512).build([frame], [mask])
+    builder = PointCloudBuilder(rig, num_points=256, max_fps_points=512)
+    crops = []
+    crop = builder._crop_view
+    monkeypatch.setattr(builder, "_crop_view", lambda f, m: crops.append(f) or crop(f, m))
+    builder.prepare(frame, mask)
+    assert len(crops) == 1
+    got = builder.build([frame], [mask])
+    assert len(crops) == 1  # reused
+    np.testing.assert_array_equal(got.points, want.points)
+    builder.build([frame], [mask.copy()])  # another mask object: cropped again
+    builder.build([Frame(depth.copy(), 0.1, "cam")], [mask])  # another frame: again
+    assert len(crops) == 3
+
+
 def test_voxel_mask_is_a_majority_vote():
     v = 0.1
     a = np.array([[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [0.03, 0.01, 0.02], [0.04, 0.04, 0.04]])
