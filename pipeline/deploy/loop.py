@@ -407,7 +407,8 @@ class LoopTuning:
     # hold the GIL meanwhile: a tick that lands on one is a tenth of a second late.
     freeze_gc: bool = True
     # Make each frame's target mask and cropped view when it arrives (in the polling thread),
-    # not in the tick that uses it: about 0.8 ms less work per tick with two cameras.
+    # not in the tick that uses it: 0.4-0.8 ms less work per tick with two cameras (a frame
+    # that arrives in the tick's own poll is still done there).
     prepare_frames: bool = True
 
     def __post_init__(self) -> None:
