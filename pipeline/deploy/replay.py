@@ -144,14 +144,19 @@ class ReplaySource(ActionSource):
         return self.episode.actions[step]
 
 
-def prepare_rig(rig: SimRig, episode: RecordedEpisode) -> None:
-    """Put the rig in the episode's first state, frozen until the first action arrives."""
-    if episode.actions.shape[1] != rig.robot.action_dim:
+def check_replayable(episode: RecordedEpisode, action_dim: int, task: str) -> None:
+    """ValueError unless the episode's actions fit the rig's robot."""
+    if episode.actions.shape[1] != action_dim:
         raise ValueError(
             f"episode {episode.index} of {episode.source or 'its dataset'} has "
-            f"{episode.actions.shape[1]}-d actions; the rig's {rig.task.name!r} robot takes "
-            f"{rig.robot.action_dim}-d ones (a dataset of another task?)"
+            f"{episode.actions.shape[1]}-d actions; the rig's {task!r} robot takes "
+            f"{action_dim}-d ones (a dataset of another task?)"
         )
+
+
+def prepare_rig(rig: SimRig, episode: RecordedEpisode) -> None:
+    """Put the rig in the episode's first state, frozen until the first action arrives."""
+    check_replayable(episode, rig.robot.action_dim, rig.task.name)
     if episode.model_params is not None:
         rig.task.apply_randomized_params(rig.model, episode.model_params)
     scene = start_scene(rig.task, rig.model, episode)

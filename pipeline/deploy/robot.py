@@ -814,6 +814,12 @@ class SimJointDriver(JointDriver):
             # Step the physics up to now first: the physics thread may be a few ms behind, and
             # the steps it owes happened before the command arrived.
             rig.advance()
+            self.apply(targets)
+
+    def apply(self, targets: np.ndarray) -> None:
+        """Set the targets at the current physics step, without stepping up to now first."""
+        rig = self.rig
+        with rig.lock:
             rig._unfreeze()
             rig.command_steps.append(rig._steps)
             rig.data.ctrl[self._act] = targets

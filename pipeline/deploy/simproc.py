@@ -186,11 +186,8 @@ class _Server:
             return ("ok", [d.read() for d in self.drivers])
         if op == "write":  # no reply: a command is fire-and-forget, as on a servo bus
             k, targets = args
-            if self.paused:
-                # The world waits: the command acts on the state it was computed from.
-                rig._unfreeze()
-                rig.command_steps.append(rig._steps)
-                rig.data.ctrl[self.drivers[k]._act] = targets
+            if self.paused:  # the world waits: the command acts on the state it was read at
+                self.drivers[k].apply(targets)
             else:
                 self.drivers[k].write(targets)
             return None
@@ -480,12 +477,9 @@ class RemoteSimRig:
 
     def prepare_replay(self, episode: Any) -> None:
         """Put the rig in the episode's first state, frozen until the first command."""
-        if episode.actions.shape[1] != self.robot.action_dim:
-            raise ValueError(
-                f"the recorded episode has {episode.actions.shape[1]}-d actions; the rig's "
-                f"{self.task.name!r} robot takes {self.robot.action_dim}-d ones (a dataset of "
-                "another task?)"
-            )
+        from pipeline.deploy.replay import check_replayable
+
+        check_replayable(episode, self.robot.action_dim, self.task.name)  # before the round trip
         self._call("prepare_replay", episode)
         self.exact_commands = True
         self.robot.reanchor()  # the controller starts from the recorded joints

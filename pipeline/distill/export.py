@@ -35,16 +35,27 @@ from pipeline.teacher.checkpoint import CheckpointError
 OPSET = 17
 
 
-class _ActionGraph(nn.Module):
-    """Student.act as a pure function of batched tensors (what the ONNX graph records)."""
+class _Graph(nn.Module):
+    """A pure function of the student and batched tensors (what an ONNX graph records)."""
 
-    def __init__(self, student: Student):
+    def __init__(self, student: Student, fn: Any):
         super().__init__()
-        self.student = student
+        self.student, self.fn = student, fn
 
-    def forward(self, points: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
-        s = self.student
-        return s.denormalize(s(points, proprio)).clamp(-1.0, 1.0)
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return self.fn(self.student, *inputs)
+
+
+def _act(s: Student, points: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+    return s.denormalize(s(points, proprio)).clamp(-1.0, 1.0)
+
+
+def _encode(s: Student, cloud: torch.Tensor) -> torch.Tensor:
+    return s.encode(cloud)
+
+
+def _head(s: Student, features: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+    return s.denormalize(s.decide(features, proprio)).clamp(-1.0, 1.0)
 
 
 def export_onnx(student: Student, path: Path, meta: dict[str, Any] | None = None) -> Path:
@@ -59,7 +70,7 @@ def export_onnx(student: Student, path: Path, meta: dict[str, Any] | None = None
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
-        graph = _ActionGraph(student.eval())
+        graph = _Graph(student.eval(), _act)
         with torch.no_grad(), warnings.catch_warnings():
             # The shape check in Student.forward is a constant of the traced graph: fine,
             # since the graph's input shapes are fixed but for the batch.
@@ -138,25 +149,6 @@ class OnnxStudent:
         return t[0] if single else t
 
 
-class _EncoderGraph(nn.Module):
-    def __init__(self, student: Student):
-        super().__init__()
-        self.student = student
-
-    def forward(self, cloud: torch.Tensor) -> torch.Tensor:
-        return self.student.encode(cloud)
-
-
-class _HeadGraph(nn.Module):
-    def __init__(self, student: Student):
-        super().__init__()
-        self.student = student
-
-    def forward(self, features: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
-        s = self.student
-        return s.denormalize(s.decide(features, proprio)).clamp(-1.0, 1.0)
-
-
 class OnnxStudentParts:
     """A student's two deploy-time steps as ONNX Runtime sessions built in memory: the
     per-frame PointNet encoder (normalisation inside; (P, 4) cloud -> (D,) features) and the
@@ -199,9 +191,9 @@ class OnnxStudentParts:
                 buf.getvalue(), sess_options=opts, providers=["CPUExecutionProvider"]
             )
 
-        self._encoder = session(_EncoderGraph(student), (cloud,), ["cloud"], "features")
+        self._encoder = session(_Graph(student, _encode), (cloud,), ["cloud"], "features")
         self._head = session(
-            _HeadGraph(student), (feats, proprio), ["features", "proprio"], "action"
+            _Graph(student, _head), (feats, proprio), ["features", "proprio"], "action"
         )
         self.cfg = c
         with torch.no_grad():

@@ -91,12 +91,7 @@ def voxel_downsample(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(V, 3) float32 voxel means of (P, 3) points and their (V,) bool majority mask (Open3D's
     voxels, in the order of their first points)."""
-    points, mask = np.asarray(points), np.asarray(mask)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (P, 3), got {points.shape}")
-    if mask.shape != (len(points),):
-        raise ValueError(f"mask must have shape ({len(points)},), got {mask.shape}")
-    means, frac = voxel_means(points, mask, _check_voxel(voxel_size))
+    means, frac = voxel_means(points, mask, _check_voxel(voxel_size))  # (it checks shapes)
     return means.astype(np.float32), frac >= 0.5
 
 
