@@ -55,6 +55,15 @@ class PPOConfig:
     adv_norm: Literal["batch", "group"] | None = None
     group_min: int = 64
     bootstrap_truncated: bool = True  # time-limit ends pay gamma * V(s) instead of zero
+    # Exploration noise's correlation from one control step to the next. 0: drawn afresh every
+    # step (white, the usual). rho in (0, 1): per copy an AR(1) (discrete Ornstein-Uhlenbeck)
+    # process of unit variance, eps_t = rho eps_(t-1) + sqrt(1 - rho^2) xi_t, drawn afresh at
+    # every episode start, so the noise moves the agent along coherent paths (about
+    # (1 + rho) / (1 - rho) steps long) instead of a random walk that stays where it started.
+    # Each action's marginal is still N(mu, std^2), the density PPO's ratio uses (colored
+    # noise in on-policy PPO: Hollenstein et al., AAAI 2024). None: the task's
+    # (`Task.ppo_noise_correlation`).
+    noise_correlation: float | None = None
 
 
 # Log std range of a state-dependent std (above 1.65, actions in [-1, 1] mostly saturate).
@@ -205,20 +214,40 @@ class PPO:
             cfg = dataclasses.replace(cfg, std="shared")
         if cfg.adv_norm is None:
             cfg = dataclasses.replace(cfg, adv_norm="batch")
+        if cfg.noise_correlation is None:
+            cfg = dataclasses.replace(cfg, noise_correlation=0.0)
+        if not 0.0 <= cfg.noise_correlation < 1.0:
+            raise ValueError(f"noise_correlation must be in [0, 1), got {cfg.noise_correlation}")
         self.cfg = cfg
         self.model = ActorCritic(obs_dim, action_dim, cfg)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.lr = cfg.lr
         self.buffer = RolloutBuffer(cfg.rollout_steps, num_envs, obs_dim, action_dim)
+        self.noise: torch.Tensor | None = None  # (N, A) correlated noise; None: none drawn yet
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Sampled (unclipped) action, its log prob, the denormalised value, the mean and the
         log std."""
         mu, log_std, v = self.model.forward_all(obs)
-        action = mu + torch.randn_like(mu) * log_std.exp()
+        xi = torch.randn_like(mu)
+        rho = self.cfg.noise_correlation
+        if rho > 0.0:
+            if self.noise is None or self.noise.shape != xi.shape:
+                self.noise = xi
+            else:
+                self.noise = rho * self.noise + math.sqrt(1.0 - rho * rho) * xi
+            xi = self.noise
+        action = mu + xi * log_std.exp()
         logp = self.model.log_prob(mu, log_std, action)
         return action, logp, self.model.denorm_value(v), mu, log_std
+
+    def episodes_ended(self, done: torch.Tensor) -> None:
+        """Copies whose episode ended (N,) bool: their correlated noise starts afresh."""
+        if self.noise is not None and bool(done.any()):
+            # A fresh unit-variance draw: the next step's rho * eps + sqrt(1 - rho^2) xi is then
+            # N(0, 1) and independent of the episode before.
+            self.noise[done] = torch.randn_like(self.noise[done])
 
     @torch.no_grad()
     def value(self, obs: torch.Tensor) -> torch.Tensor:

@@ -99,6 +99,10 @@ class TeacherConfig:
         check_range("ppo.gamma", p.gamma, 0, 1)
         check_range("ppo.gae-lambda", p.gae_lambda, 0, 1)
         check_range("ppo.clip", p.clip, 1e-6)
+        if p.noise_correlation is not None and not 0 <= p.noise_correlation < 1:
+            raise ValueError(
+                f"--ppo.noise-correlation must be in [0, 1), got {p.noise_correlation}"
+            )
         check_range("ppo.rollout-steps", p.rollout_steps, 1)
         check_range("ppo.epochs", p.epochs, 1)
         check_range("ppo.minibatches", p.minibatches, 1, self.num_envs * p.rollout_steps)
@@ -258,6 +262,7 @@ class TeacherRun:
             "entropy_coef": task_cls.ppo_entropy_coef,
             "std": task_cls.ppo_std,
             "adv_norm": task_cls.ppo_adv_norm,
+            "noise_correlation": task_cls.ppo_noise_correlation,
         }
         unset = {k: v for k, v in task_ppo.items() if getattr(cfg.ppo, k) is None}
         asked_groups = cfg.ppo.adv_norm == "group"
@@ -410,6 +415,7 @@ class TeacherRun:
             if self.cfg.ppo.bootstrap_truncated:
                 reward = reward + gamma * value * (res.truncated & ~res.terminated)
             ppo.buffer.add(obs, action, logp, value, reward, done, mu, log_std)
+            ppo.episodes_ended(done)
             explores.append({k: res.explore[k] for k in EXPLORE_KEYS})
             tally["ep_return"] += res.reward
             if done.any():

@@ -1,5 +1,7 @@
 """PPO learns on a tiny problem; GAE on a hand-computed case."""
 
+import math
+
 import pytest
 import torch
 
@@ -107,3 +109,57 @@ def test_group_normalisation_is_used_only_when_asked_for():
     assert torch.equal(params_after("batch", True), plain)
     assert torch.equal(params_after("group", False), plain)  # no groups: the usual
     assert not torch.allclose(params_after("group", True), plain)
+
+
+def test_white_noise_is_the_old_sampling_bit_for_bit():
+    """noise_correlation 0 (the default) draws the action exactly as before the option."""
+    ppo = PPO(3, 2, 8, PPOConfig(hidden=(16,)))
+    obs = torch.randn(8, 3)
+    torch.manual_seed(5)
+    action, *_, mu, log_std = ppo.act(obs)
+    torch.manual_seed(5)
+    expected = mu + torch.randn_like(mu) * log_std.exp()
+    assert torch.equal(action, expected) and ppo.noise is None
+
+
+def test_correlated_noise_has_unit_marginals_the_asked_correlation_and_restarts():
+    torch.manual_seed(0)
+    n, rho = 4000, 0.9
+    ppo = PPO(3, 2, n, PPOConfig(hidden=(16,), noise_correlation=rho))
+    obs = torch.zeros(n, 3)
+
+    @torch.no_grad()
+    def noise() -> torch.Tensor:
+        action, logp, _, mu_, ls = ppo.act(obs)
+        eps = (action - mu_) / ls.exp()
+        # The log density is the marginal Gaussian's.
+        expected = (-0.5 * eps * eps - ls - 0.5 * math.log(2 * math.pi)).sum(-1)
+        assert torch.allclose(logp, expected, atol=1e-5)
+        return eps
+
+    first = noise()
+    for _ in range(20):
+        last, now = first, noise()
+        first = now
+    prev, cur = last.flatten(), now.flatten()
+    assert cur.std() == pytest.approx(1.0, abs=0.05)  # unit variance, however long it runs
+    assert torch.corrcoef(torch.stack([prev, cur]))[0, 1] == pytest.approx(rho, abs=0.02)
+    ended = torch.zeros(n, dtype=torch.bool)
+    ended[: n // 2] = True
+    ppo.episodes_ended(ended)
+    after = noise()
+    before = cur.view_as(after)
+
+    def corr(rows: torch.Tensor) -> float:
+        pair = torch.stack([before[rows].flatten(), after[rows].flatten()])
+        return float(torch.corrcoef(pair)[0, 1])
+
+    assert abs(corr(ended)) < 0.06  # a new episode's noise owes nothing to the last one
+    assert corr(~ended) == pytest.approx(rho, abs=0.03)
+    assert after.std() == pytest.approx(1.0, abs=0.05)
+
+
+@pytest.mark.parametrize("rho", [-0.1, 1.0])
+def test_noise_correlation_outside_zero_to_one_is_refused(rho):
+    with pytest.raises(ValueError, match="noise_correlation"):
+        PPO(3, 2, 4, PPOConfig(hidden=(16,), noise_correlation=rho))

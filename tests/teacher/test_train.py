@@ -296,3 +296,34 @@ def test_per_group_advantages_take_the_explorers_clusters(tmp_path, monkeypatch)
     tr = TeacherRun(tiny(tmp_path / "d", method="tr"))
     assert tr.ppo.cfg.adv_norm == tr.cfg.ppo.adv_norm == "batch"
     assert TeacherRun(tiny(tmp_path / "e")).ppo.cfg.adv_norm == "group"
+
+
+def test_correlated_noise_is_the_tasks_default_and_restarts_with_each_episode(
+    tmp_path, monkeypatch
+):
+    """An unset --ppo.noise-correlation takes the task's; the runner restarts a copy's noise
+    when its episode ends, and records the resolved value."""
+    import dataclasses
+
+    from pipeline.sim.tasks.box_push import BoxPush
+    from pipeline.teacher.ppo import PPO
+
+    ended: list[torch.Tensor] = []
+    restart = PPO.episodes_ended
+
+    def spy(self, done):
+        ended.append(done.clone())
+        return restart(self, done)
+
+    monkeypatch.setattr(PPO, "episodes_ended", spy)
+    monkeypatch.setattr(BoxPush, "ppo_noise_correlation", 0.8)
+    # Episodes of 8 steps, so that some end within the 64 steps.
+    run = TeacherRun(tiny(tmp_path, total_steps=128, task="box_push:episode_steps=8"))
+    run.run()
+    assert json.loads((run.dir / "config.json").read_text())["ppo"]["noise_correlation"] == 0.8
+    assert run.ppo.noise is not None and run.ppo.noise.shape == (4, 2)
+    assert len(ended) == 128 // 4 and any(bool(d.any()) for d in ended)
+    explicit = dataclasses.replace(SMALL_PPO, noise_correlation=0.0)
+    assert TeacherRun(tiny(tmp_path / "b", ppo=explicit)).ppo.cfg.noise_correlation == 0.0
+    with pytest.raises(ValueError, match="noise-correlation"):
+        tiny(tmp_path / "c", ppo=dataclasses.replace(SMALL_PPO, noise_correlation=1.0))

@@ -218,6 +218,8 @@ class Task(ABC):
     ppo_std: ClassVar[str] = "shared"
     # ... and its advantage normalisation, when `--ppo.adv-norm` is not given (`PPOConfig`).
     ppo_adv_norm: ClassVar[str] = "batch"
+    # ... and the correlation of its exploration noise between steps (`PPOConfig`; 0: white).
+    ppo_noise_correlation: ClassVar[float] = 0.0
 
     # Filled by subclasses in `build`.
     target_shape: ObjectShape
