@@ -3,10 +3,10 @@
 A change to the robot or a scene is checked against these before anything is trained on it:
 singulation's press-and-drag, retrieval's hook-and-lift from both of its starts and the same
 hook-and-lift on tiled retrieval's near-row cubes, grasping's mug handle pinch, board lifting's
-squeeze-and-lift, box opening's lid lift (success rates over seeded copies) and the
-scripted approach (share of copies whose palmar keypoints touch the target, with the paper's
-distance and force thresholds). Run it on two checkouts to compare robot models: the figures
-are the same commands on the same seeds.
+squeeze-and-lift, box opening's lid lift and the same lift on the waffle iron (success rates
+over seeded copies) and the scripted approach (share of copies whose palmar keypoints touch
+the target, with the paper's distance and force thresholds). Run it on two checkouts to compare
+robot models: the figures are the same commands on the same seeds.
 """
 
 from __future__ import annotations
@@ -93,6 +93,9 @@ def main() -> None:
         )
         rows[f"lift_lid/box/seed{seed}"] = solved(
             "box_opening", LiftLid, args.num_envs, seed, args.threads
+        )
+        rows[f"lift_lid/waffle_iron/seed{seed}"] = solved(
+            "waffle_opening", LiftLid, args.num_envs, seed, args.threads
         )
         rows[f"approach/seed{seed}"] = approach(args.num_envs, seed, args.threads)
     for name, r in rows.items():

@@ -35,7 +35,7 @@ def test_console_script_reports_user_errors_in_one_line(tmp_path):
     assert res.returncode == 2
     assert res.stderr.strip() == (
         "pipeline: error: unknown task 'nope'; registered tasks: board_lifting, box_opening, "
-        "box_push, grasping, inhand, retrieval, singulation, tiled_retrieval"
+        "box_push, grasping, inhand, retrieval, singulation, tiled_retrieval, waffle_opening"
     )
 
 

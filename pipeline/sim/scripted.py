@@ -428,6 +428,12 @@ class LiftLid:
     stand-off points), slide in (the right fingertips under the overhang, the left ones onto
     the ledge, pressing), lift (the fingertip target turns about the hinge to `angle`), hold.
     Orientations stay at the start; the hands keep their joints.
+
+    The same on the waffle iron (`WaffleOpening`: the task says where): the left hand presses
+    the base's handle, the right pads go under the lid's handle and, as the lid turns, slide
+    `inward` (4 cm) along it towards the hinge, so that the right arm still reaches the lid
+    near a quarter turn, and the left hand's flange keeps its pads' offset from the end of the
+    approach (`hold_left`). The task's `lift_lid` gives these.
     """
 
     def __init__(
@@ -441,14 +447,21 @@ class LiftLid:
         push: float = -0.004,
         clearance: float = 0.02,
         lead: float = 0.15,
+        inward: float | None = None,
+        hold_left: bool | None = None,
     ):
         from pipeline.sim.tasks.bimanual import SIDES, BoxOpening
 
         if not isinstance(sim.task, BoxOpening):
-            raise ValueError(f"LiftLid needs the box-opening task, not {sim.task.name!r}")
+            raise ValueError(f"LiftLid needs a box- or waffle-opening task, not {sim.task.name!r}")
         self.sim, self.task, self.sides = sim, sim.task, SIDES
         self.angle, self.press, self.push, self.clearance = angle, press, push, clearance
         self.lead = lead
+        # The task's own settings where not given (the box's: none; `BoxOpening.lift_lid`).
+        opts = sim.task.lift_lid
+        self.inward = opts.get("inward", 0.0) if inward is None else inward
+        self.hold_left = opts.get("hold_left", False) if hold_left is None else hold_left
+        self._left_offset = None
         self.approach_steps, self.slide_steps, self.lift_steps = (
             approach_steps,
             slide_steps,
@@ -471,19 +484,19 @@ class LiftLid:
         """Per side (N, 3) world target of the hand's fingertip pads this step, and the
         right hand's (N,) lift angle: the ramp, but never more than `lead` ahead of the lid
         (the pads stay under it when it lags)."""
-        task, cfg, k = self.task, self.task.cfg, self.k
+        task, k = self.task, self.k
         base = reads["base_pos"].double().numpy()
         axes = reads["base_axes"].double().numpy()  # rows: the base's axes in the world
-        bx, by, bz = cfg.base_size
         n = base.shape[0]
-        # Left: above the +x ledge, then pressing on it.
-        ledge = bx / 2 - 0.05  # the ring finger clear of the lid, the index over the end
+        # Left: above the part of the base it holds (the box: its +x ledge), then pressing.
         drop = 0.05 if k < self.approach_steps else -self.press
-        left = np.tile([ledge, 0.0, bz / 2 + 0.01 + drop], (n, 1))
-        # Right: the pads (palm up) under the overhang, pressing up on it, relative to the
-        # hinge in the base frame; first in front of the edge, then slid under and turned.
+        left = np.tile(task.hold_point() + np.array([0.0, 0.0, drop]), (n, 1))
+        # Right: the pads (palm up) under the overhang (the waffle iron: its lid's handle),
+        # pressing up on it, relative to the hinge in the base frame; first in front of the
+        # edge, then slid under and turned.
         hinge = task.hinge_offset()
-        under = np.array([0.0, -by - self.clearance, self.push])
+        face, lift = task.lift_offset()
+        under = np.array([0.0, face - self.clearance, lift + self.push])
         frac = (k - self.approach_steps - self.slide_steps) / self.lift_steps
         ramp = float(np.clip(frac, 0.0, 1.0)) * self.angle
         lid = task.lid_angle(reads).double().numpy()
@@ -491,6 +504,9 @@ class LiftLid:
         if k < self.approach_steps:
             right = np.tile(hinge + under + [0.0, -0.06, -0.01], (n, 1))
             angle[:] = 0.0
+        elif self.inward:  # the pads slide along the lid towards the hinge as it turns
+            slid = under + np.outer(angle / self.angle, [0.0, self.inward, 0.0])
+            right = hinge + np.stack([_turn_x(u, a) for u, a in zip(slid, angle, strict=True)])
         else:
             right = hinge + np.stack([_turn_x(under, a) for a in angle])
         to_world = lambda p: base + (p[:, None, :] @ axes)[:, 0]  # noqa: E731 (per copy)
@@ -506,7 +522,14 @@ class LiftLid:
             pos = reads[f"{side}_flange_pos"].double().numpy()
             mat = np.swapaxes(reads[f"{side}_flange_axes"].double().numpy(), 1, 2)
             tips = reads["kp_pos"].double().numpy()[:, self.tips[side]].mean(1)
-            goal = targets[side] + (pos - tips)  # the flange where the pads reach the target
+            offset = pos - tips
+            if side == "l" and self.hold_left and self.k >= self.approach_steps:
+                # Pressing, the pads stick and the fingers bend: the flange keeps the pads'
+                # offset from the end of the approach (chasing the pads, it would walk away).
+                if self._left_offset is None:
+                    self._left_offset = offset
+                offset = self._left_offset
+            goal = targets[side] + offset  # the flange where the pads reach the target
             acts[:, 22 * j : 22 * j + 3] = np.clip((goal - pos) / a.pos_scale, -1, 1)
             for i in range(sim.num_envs):
                 # The right hand turns with the lid (its palm stays on the lid's underside).

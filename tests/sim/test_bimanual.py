@@ -17,6 +17,8 @@ from pipeline.sim.tasks.bimanual import (
     BoardLifting,
     BoxOpening,
     BoxOpeningConfig,
+    WaffleOpening,
+    WaffleOpeningConfig,
 )
 
 
@@ -199,6 +201,9 @@ EASY = {  # variants in which any gated episode succeeds quickly (collection nee
         BoardLiftConfig(target_height=0.2, height_tolerance=1.0, success_hold_steps=3)
     ),
     "box_opening": lambda: BoxOpening(BoxOpeningConfig(angle_tolerance=10.0, success_hold_steps=3)),
+    "waffle_opening": lambda: WaffleOpening(
+        WaffleOpeningConfig(angle_tolerance=10.0, success_hold_steps=3)
+    ),
 }
 
 
@@ -274,10 +279,17 @@ def _set_lid(task, d, angle: float) -> None:
     d.qvel[:] = 0.0
 
 
-def test_the_lid_turns_on_its_hinge_and_the_angle_reads_it(box):
+@pytest.fixture(scope="module", params=["box_opening", "waffle_opening"])
+def opening(request):
+    return make_task(request.param)
+
+
+def test_the_lid_turns_on_its_hinge_and_the_angle_reads_it(opening):
     """The lid is a free body held on the base's edge by two connect constraints: closed it
     rests on the base, turned by hand it keeps its hinge line, the read angle is the turn,
-    and at the goal angle its pose is the goal pose the reset returned."""
+    and at the goal angle its pose is the goal pose the reset returned (the box's and the
+    waffle iron's)."""
+    box = opening
     sim = BatchedSim(box, num_envs=1, seed=0, threads=1)
     sim.reset()
     goal = sim.goal[0].copy()
@@ -296,8 +308,9 @@ def test_the_lid_turns_on_its_hinge_and_the_angle_reads_it(box):
         assert np.abs(d.efc_pos[d.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY]).max() < 1e-3
     q = box.target_qpos
     assert np.allclose(d.qpos[q : q + 3], goal[:3], atol=0.01)  # the goal: where it stands now
-    # Beyond the goal the lid rests on the stops, inside the goal's tolerance.
-    _set_lid(box, d, 1.7)
+    # Beyond the goal the lid rests on the stops, inside the goal's tolerance (the waffle
+    # iron's heavy lid, put far into its stops, would spring off them past its balance).
+    _set_lid(box, d, 1.7 if box.name == "box_opening" else box.cfg.stop_angle + 0.04)
     mujoco.mj_forward(m, d)
     for _ in range(200):
         mujoco.mj_step(m, d)
@@ -366,3 +379,69 @@ def test_the_opening_gate_and_each_hands_reach(box):
     yaw = torch.atan2(r["base_axes"][:, 0, 1], r["base_axes"][:, 0, 0]).abs()
     assert float(yaw.max()) > 0.06  # wider than the default noise
     assert float(wide.base_tilt(r).max()) < 0.01
+
+
+# ----- the waffle iron -------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def waffle():
+    return make_task("waffle_opening")
+
+
+def test_the_waffle_iron_is_built_to_size_with_both_handles(waffle):
+    """Base plate 26 x 22 x 7 cm (1.0 kg with its handle and foot), lid plate 22 x 20 x 4 cm
+    (0.35 kg with its handle); the target shape is the lid and its handle, whose surface
+    points reach 5 cm out from the lid's free edge; the left hand's reach counts to the base's
+    handle."""
+    assert isinstance(waffle, BoxOpening) and waffle.name == "waffle_opening"
+    m, cfg = waffle.model, waffle.cfg
+    base = m.body(waffle.base_body).id
+    assert m.body_mass[base] == pytest.approx(1.0, abs=0.01)  # and the stops: 8 g
+    assert cfg.base_size == (0.26, 0.22, 0.07)
+    assert m.body_mass[waffle.target_body] == pytest.approx(0.35)
+    assert cfg.lid_size == (0.22, 0.20, 0.04)
+    shape = waffle.target_shape
+    assert shape.kind == "composite" and len(shape.parts) == 2
+    assert shape.size == pytest.approx((0.22, 0.25, 0.04))  # plate + 5 cm of handle
+    pts = np.asarray(waffle.surface.points)
+    assert pts[:, 1].min() == pytest.approx(-0.10 - 0.05, abs=2e-3)
+    # Closed, the handle sticks 3 cm out past the base's -y face, 1 cm above the base's top.
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    handle = m.geom("target_geom1").id
+    lo = d.geom_xpos[handle] - m.geom_size[handle]
+    face = waffle.base_centre()[1] - cfg.base_size[1] / 2
+    assert lo[1] == pytest.approx(face - 0.03, abs=1e-6)
+    assert lo[2] - (waffle.base_centre()[2] + cfg.base_size[2] / 2) == pytest.approx(0.01)
+    # The base's handle's end stands on a foot: its bottom on the table, as the plate's.
+    foot = m.geom(f"{waffle.base_body}_geom2").id
+    assert d.geom_xpos[foot][2] - m.geom_size[foot][2] == pytest.approx(cfg.table_top)
+    r = {"base_pos": torch.tensor([[0.0, 0.0, 0.0]]), "base_axes": torch.eye(3)[None]}
+    on_handle = torch.tensor([[[0.16, 0.0, 0.036]]])  # just above the handle, off the plate
+    assert float(waffle.base_distance(r, on_handle)[0, 0]) == pytest.approx(0.001, abs=1e-5)
+
+
+def test_a_scripted_lift_opens_the_waffle_iron(waffle):
+    """Feasibility: the box's scripted lift on the waffle iron (the left hand presses the
+    base's handle, the right pads go under the lid's handle, then slide along the lid as it
+    turns): the lid within 0.1 rad of a quarter turn with the base on the table and upright
+    for 17 steps (16 of 16 seeded copies on seed 0, 48 of 48 on seeds 1-2)."""
+    n = 8
+    sim = BatchedSim(waffle, num_envs=n, seed=0, threads=1)
+    sim.reset()
+    policy = LiftLid(sim)
+    assert policy.inward == WaffleOpening.lift_lid["inward"] > 0 and policy.hold_left
+    done = np.zeros(n, dtype=bool)
+    won = np.zeros(n, dtype=bool)
+    for _ in range(waffle.cfg.episode_steps):
+        res = sim.step(policy())
+        new = res.success.numpy() & ~done
+        if new.any():
+            theta = res.reward_terms["progress"].numpy()[new] * waffle.cfg.target_angle
+            assert (np.abs(theta - waffle.cfg.target_angle) < waffle.cfg.angle_tolerance).all()
+            assert res.reward_terms["gate"].numpy()[new].all()
+        won |= new
+        done |= (res.terminated | res.truncated).numpy()
+        if done.all():
+            break
+    assert int(won.sum()) >= 7, f"{int(won.sum())} of {n} opened"
+    assert res.info["unstable_resets"] == 0

@@ -165,7 +165,7 @@ def test_action_shape_is_checked():
 def test_unknown_task_names_the_registered_ones():
     names = (
         "board_lifting, box_opening, box_push, grasping, inhand, retrieval, singulation, "
-        "tiled_retrieval"
+        "tiled_retrieval, waffle_opening"
     )
     with pytest.raises(ValueError, match=f"registered tasks: {names}"):
         get_task_class("pick_place")

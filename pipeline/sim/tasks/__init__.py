@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 
 from pipeline.sim.tasks.base import Task, TaskConfig
-from pipeline.sim.tasks.bimanual import BoardLifting, BoxOpening
+from pipeline.sim.tasks.bimanual import BoardLifting, BoxOpening, WaffleOpening
 from pipeline.sim.tasks.box_push import BoxPush
 from pipeline.sim.tasks.grasping import Grasping
 from pipeline.sim.tasks.inhand import InHandReorientation
@@ -30,6 +30,7 @@ TASKS: dict[str, type[Task]] = {
         InHandReorientation,
         BoardLifting,
         BoxOpening,
+        WaffleOpening,
     )
 }
 DEFAULT_TASK = "singulation"

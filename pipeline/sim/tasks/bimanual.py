@@ -1,5 +1,6 @@
 """Two xArm7 + LEAP robots: the bimanual task base, Bimanual Board Lifting and Bimanual Object
-Opening (a box with a hinged lid: `BoxOpening`, its own docstring).
+Opening (a box with a hinged lid: `BoxOpening`; a waffle iron: `WaffleOpening`; their own
+docstrings).
 
 Robots: a right hand on one arm and a mirrored left hand on another, the bases 0.60 m apart and
 0.50 m behind the object along the arms' forward axis (+x), as in the published bimanual tasks.
@@ -29,13 +30,14 @@ facing each other.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import mujoco
 import numpy as np
 import torch
 
 from pipeline.sim.ik import ArmHandActionConfig, ArmHandController, DiffIK, IKConfig
-from pipeline.sim.objects import ObjectShape
+from pipeline.sim.objects import CompositeShape, ObjectShape, ShapePart
 from pipeline.sim.robot import (
     ROBOT_BIT,
     SCENE_BIT,
@@ -54,7 +56,7 @@ from pipeline.sim.tasks.base import (
     TaskConfig,
     quat_to_mat,
 )
-from pipeline.sim.tasks.hand_arm import robot_sensor_groups
+from pipeline.sim.tasks.hand_arm import robot_sensor_groups, shape_volume
 
 SIDES = ("r", "l")  # right robot first, everywhere (actions, proprio, keypoints)
 # Flange orientations (columns: flange axes in the world): fingers down (flange z = -z), the
@@ -501,6 +503,9 @@ class BoxOpening(BimanualTask):
     )
     Config = BoxOpeningConfig
     cfg: BoxOpeningConfig
+    base_body = "box_base"  # the base's free body (the lid is 'target')
+    lift_lid: ClassVar[dict] = {}  # the scripted `LiftLid`'s settings for this object
+    rgba = ((0.35, 0.5, 0.75, 1.0), (0.85, 0.75, 0.55, 1.0))  # the base's, the lid's
 
     # ----- geometry -----
     def base_centre(self) -> np.ndarray:
@@ -518,9 +523,32 @@ class BoxOpening(BimanualTask):
         _, by, bz = self.cfg.base_size
         return np.array([0.0, by / 2, bz / 2])
 
+    def lid_shape(self) -> ObjectShape | CompositeShape:
+        """The lid in its own frame (the closed lid's centre): the task's target shape."""
+        return ObjectShape("box", self.cfg.lid_size)
+
+    def base_parts(self) -> tuple[ShapePart, ...]:
+        """The base's primitives in its frame (the first: the box whose bottom is on the table)."""
+        return (ShapePart(ObjectShape("box", self.cfg.base_size)),)
+
+    def stop_xs(self) -> tuple[float, ...]:
+        """The lid stops' x in the base frame (along the hinge)."""
+        return (-0.05, 0.05)
+
+    def lift_offset(self) -> tuple[float, float]:
+        """Where a hand lifts the lid, relative to the hinge in the base frame: the y of the
+        base's free-side face and the z of the lid's underside there (its overhang's)."""
+        return -self.cfg.base_size[1], 0.0
+
+    def hold_point(self) -> np.ndarray:
+        """The left hand's pads' target above the part of the base it holds down (base frame):
+        1 cm above the +x ledge, the ring finger clear of the lid, the index over the end."""
+        bx, _, bz = self.cfg.base_size
+        return np.array([bx / 2 - 0.05, 0.0, bz / 2 + 0.01])
+
     def build_scene(self, spec: mujoco.MjSpec) -> None:
         cfg = self.cfg
-        self.target_shape = ObjectShape("box", cfg.lid_size)
+        self.target_shape = self.lid_shape()
         c = self.base_centre()
         spec.worldbody.add_geom(
             name="table",
@@ -532,37 +560,21 @@ class BoxOpening(BimanualTask):
             friction=[cfg.friction, 0.005, 0.0001],
             rgba=[0.6, 0.45, 0.3, 1],
         )
-        base = spec.worldbody.add_body(name="box_base", pos=c.tolist())
-        base.add_freejoint(name="box_base_joint")
-        base.add_geom(
-            name="box_base_geom",
-            type=mujoco.mjtGeom.mjGEOM_BOX,
-            size=[s / 2 for s in cfg.base_size],
-            mass=cfg.base_mass,
-            contype=SCENE_BIT,
-            conaffinity=SCENE_BIT | ROBOT_BIT,
-            friction=[cfg.friction, 0.005, 0.0001],
-            rgba=[0.35, 0.5, 0.75, 1],
-        )
+        base = spec.worldbody.add_body(name=self.base_body, pos=c.tolist())
+        base.add_freejoint(name=f"{self.base_body}_joint")
+        self._add_parts(base, f"{self.base_body}_geom", self.base_parts(), cfg.base_mass, 0)
         lid = spec.worldbody.add_body(name="target", pos=(c + self.lid_offset()).tolist())
         joint = lid.add_freejoint(name="target_joint")
         joint.damping = [cfg.hinge_damping, 0.0, 0.0]  # linear only (the rest: polynomial terms)
         joint.frictionloss = cfg.hinge_friction
-        lid.add_geom(
-            name="target_geom",
-            type=mujoco.mjtGeom.mjGEOM_BOX,
-            size=[s / 2 for s in cfg.lid_size],
-            mass=cfg.lid_mass,
-            contype=SCENE_BIT,
-            conaffinity=SCENE_BIT | ROBOT_BIT,
-            friction=[cfg.friction, 0.005, 0.0001],
-            rgba=[0.85, 0.75, 0.55, 1],
-        )
+        shape = self.target_shape
+        parts = shape.parts if isinstance(shape, CompositeShape) else (ShapePart(shape),)
+        self._add_parts(lid, "target_geom", parts, cfg.lid_mass, 1)
         # Stops behind the hinge: the open lid's top face rests on them at `stop_angle`.
         h, lz = self.hinge_offset(), cfg.lid_size[2]
         over = cfg.stop_angle - np.pi / 2
         up = 0.04  # the stops' height above the hinge
-        for x in (-0.05, 0.05):
+        for x in self.stop_xs():
             base.add_geom(
                 name=f"lid_stop{'ab'[x > 0]}",
                 type=mujoco.mjtGeom.mjGEOM_BOX,
@@ -579,9 +591,30 @@ class BoxOpening(BimanualTask):
             eq = spec.add_equality(name=f"hinge{'ab'[x > 0]}")
             eq.type = mujoco.mjtEq.mjEQ_CONNECT
             eq.objtype = mujoco.mjtObj.mjOBJ_BODY
-            eq.name1, eq.name2 = "target", "box_base"
+            eq.name1, eq.name2 = "target", self.base_body
             eq.data[:3] = hinge_in_lid + np.array([x, 0.0, 0.0])
             eq.solref = [0.005, 1.0]
+
+    def _add_parts(
+        self, body: mujoco.MjsBody, name: str, parts: tuple[ShapePart, ...], mass: float, k: int
+    ) -> None:
+        """One geom per part (`name`, then `name1`, ...), `mass` spread by volume, coloured
+        as `rgba[k]` (0: the base, 1: the lid)."""
+        volumes = [shape_volume(p.shape) for p in parts]
+        for j, (part, vol) in enumerate(zip(parts, volumes, strict=True)):
+            gtype, gsize = part.shape.mujoco_geom()
+            body.add_geom(
+                name=f"{name}{j}" if j else name,
+                type=getattr(mujoco.mjtGeom, f"mjGEOM_{gtype.upper()}"),
+                size=gsize,
+                pos=list(part.pos),
+                quat=list(part.quat),
+                mass=mass * (vol / sum(volumes)),
+                contype=SCENE_BIT,
+                conaffinity=SCENE_BIT | ROBOT_BIT,
+                friction=[self.cfg.friction, 0.005, 0.0001],
+                rgba=list(self.rgba[k]),
+            )
 
     def start_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         cfg = self.cfg
@@ -601,7 +634,7 @@ class BoxOpening(BimanualTask):
         return ["table"]
 
     def sensor_groups(self) -> dict[str, list[tuple[str, str, str]]]:
-        base = ("XBODY", "box_base")
+        base = ("XBODY", self.base_body)
         return super().sensor_groups() | {
             "base_pos": [("FRAMEPOS", *base)],
             "base_quat": [("FRAMEQUAT", *base)],
@@ -617,7 +650,12 @@ class BoxOpening(BimanualTask):
         untarget = _rot_axis(HINGE_AXIS, self.cfg.target_angle).T
         self._untarget = torch.as_tensor(untarget, dtype=torch.float32)
         self._base_half = torch.tensor(self.cfg.base_size, dtype=torch.float32) / 2
-        body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "box_base")
+        # The base's boxes (centre, half extents; base frame) for the left hand's reach.
+        self._base_boxes = [
+            (torch.tensor(p.pos, dtype=torch.float32), torch.tensor(p.shape.size) / 2)
+            for p in self.base_parts()
+        ]
+        body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, self.base_body)
         self.base_qpos = int(model.jnt_qposadr[model.body_jntadr[body]])
 
     # ----- reset -----
@@ -670,10 +708,14 @@ class BoxOpening(BimanualTask):
         return torch.arccos(((trace - 1.0) / 2.0).clamp(-1.0, 1.0))
 
     def base_distance(self, r: dict[str, torch.Tensor], points: torch.Tensor) -> torch.Tensor:
-        """(N, P) distance of world points (N, P, 3) to the base's box."""
+        """(N, P) distance of world points (N, P, 3) to the base (the nearest of its boxes)."""
         local = (points - r["base_pos"][:, None]) @ r["base_axes"].transpose(1, 2)
-        half = self._base_half.to(local.dtype)
-        return (local.abs() - half).clamp(min=0.0).norm(dim=-1)
+        out = None
+        for centre, half in self._base_boxes:  # made once in `_resolve`
+            off = local - centre.to(local.dtype)
+            d = (off.abs() - half.to(local.dtype)).clamp(min=0.0).norm(dim=-1)
+            out = d if out is None else torch.minimum(out, d)
+        return out
 
     def privileged_layout(self) -> dict[str, int]:
         return super().privileged_layout() | {"base_pose": 7, "base_vel": 6, "lid_angle": 1}
@@ -713,6 +755,139 @@ class BoxOpening(BimanualTask):
 
     def failed(self, r: dict[str, torch.Tensor]) -> torch.Tensor:
         return r["base_pos"][:, 2] < self.cfg.table_top - 0.05
+
+
+# The left hand over the waffle iron's base handle: fingers down, the palmar side towards the
+# robots (flange +x = -x), so that its fingers line up along the handle (y); pressing bends
+# them and moves the palm away from the lid (+x).
+PALM_TO_ROBOTS = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+@dataclass(frozen=True)
+class WaffleOpeningConfig(BoxOpeningConfig):
+    """A waffle iron on the table (our frame, metres): a base plate and a lid plate hinged
+    behind its +y edge, each with a handle bar (`WaffleOpening`)."""
+
+    base_size: tuple[float, float, float] = (0.26, 0.22, 0.07)  # x (along the hinge), y, z
+    base_mass: float = 1.0  # kg, plate, handle and foot (spread by volume)
+    lid_size: tuple[float, float, float] = (0.22, 0.20, 0.04)  # the plate: its -y edge 2 cm in
+    lid_mass: float = 0.35  # plate and handle
+    # The lid's handle: x, y (out from the lid's free edge: 3 cm past the base's face), z; its
+    # centre this far above the lid plate's mid-plane (its underside 1 cm above the base).
+    lid_handle: tuple[float, float, float] = (0.14, 0.05, 0.02)
+    lid_handle_z: float = 0.0
+    # The base's handle: x (out from its +x face), y, z; its top flush with the base's top.
+    base_handle: tuple[float, float, float] = (0.07, 0.14, 0.02)
+    base_foot: float = 0.02  # m (x) of the foot under the base handle's end
+    stop_x: float = 0.08  # the lid stops at x = +/- this (base frame)
+    # The hinge axis this far behind the base's (and the closed lid's) +y edge, at the base's
+    # top: the thick lid's edge swings clear of the base's (on the edge itself, the two grind
+    # and hold a lid pushed onto its stops short of them).
+    hinge_gap: float = 0.01
+    object_x: float = 0.40  # 5 cm nearer than the box: the base's handle within the left's reach
+
+
+class WaffleOpening(BoxOpening):
+    """Open a waffle iron's hinged lid a quarter turn while its heavy base stays on the table.
+
+    The paper's second Bimanual Object Opening object (ARCTIC's waffle iron), built from
+    primitives at the paper's scale (the LEAP hand is about 1.5 times a human hand). All but
+    the geometry is `BoxOpening`'s: the lid (the target) a free body held on its hinge by two
+    `connect` constraints, the hinge's damping and friction, the stops at 1.62 rad, phi =
+    theta / 1.57, success |theta - 1.57| < 0.10 held 17 steps, the gate (the base on the table
+    and within 0.20 rad of its start orientation), w_r 5, w_t 100, w_s 200, 120 steps, the
+    right hand's reach measured to the lid and the left's to the base (its plate, handle and
+    foot); ContactExplorer counts contacts on the lid only.
+
+    Sizes (x along the hinge, as the box's): the base plate 26 x 22 x 7 cm on the table (top
+    at 0.10 m, 0.40 m in front of the robots, 5 cm nearer than the box), 1.0 kg with a handle
+    bar 7 x 14 x 2 cm out of its +x face (top flush with the base's top) whose end stands on a
+    2 cm foot; the lid plate 22 x 20 x 4 cm on the base, its back flush with the base's back
+    (+y) edge and its free (-y) edge 2 cm in from the base's front face, 0.35 kg with a handle
+    bar 14 x 5 x 2 cm out of that edge (3 cm past the base's face, its underside 1 cm above
+    the base: fingertips get under it). The hinge axis runs 1 cm behind the base's top back
+    edge (on the edge, the thick lid grinds on it); the stops catch the lid at 1.62 rad, and
+    its balance is near 1.4 rad: a lid pushed past that falls onto the stops, inside the
+    goal. The target shape is the lid with its handle (a `CompositeShape`: ContactExplorer's
+    surface points and regions cover both). The right hand starts 20 cm above the handle's
+    free edge, fingers down (as the box's); the left one 24 cm above the base's handle,
+    fingers down along it, its palmar side towards the robots.
+
+    Solvable: `LiftLid` with this task's `lift_lid` (the left hand presses the base's handle;
+    the right hand's pads go under the lid's handle, turn with the lid and slide 4 cm along
+    it towards the hinge, so that the right arm still reaches it near a quarter turn) opens
+    it in 48 of 48 seeded copies (24 each on seeds 1 and 2; 16 of 16 on seed 0, 47 of 48 on
+    seeds 3-5), in about 88 of the 120 steps.
+
+    Unlike ARCTIC's waffle iron: boxes instead of its rounded plates and moulded handles (no
+    grid pattern, no cord), a plain hinge without a spring or latch, masses guessed for a
+    household iron at this scale, and the base's handle on its +x side where the left hand
+    reaches it clear of the lid's sweep (the real one's is at the front, under the lid's,
+    the right hand's side); its foot is ours: pressed beyond the base's footprint, the bar
+    levered the base over its edge.
+    """
+
+    name = "waffle_opening"
+    description = (
+        "Bimanual Object Opening: two xArm + LEAP robots open a waffle iron's hinged lid a "
+        "quarter turn while its base stays on the table"
+    )
+    Config = WaffleOpeningConfig
+    cfg: WaffleOpeningConfig
+    base_body = "waffle_base"
+    lift_lid: ClassVar[dict] = {"inward": 0.04, "hold_left": True}
+    rgba = ((0.22, 0.22, 0.24, 1.0), (0.72, 0.72, 0.75, 1.0))
+
+    def lid_shape(self) -> CompositeShape:
+        cfg = self.cfg
+        ly, hy = cfg.lid_size[1], cfg.lid_handle[1]
+        handle = ShapePart(
+            ObjectShape("box", cfg.lid_handle), (0.0, -(ly + hy) / 2, cfg.lid_handle_z)
+        )
+        return CompositeShape("waffle_lid", (ShapePart(ObjectShape("box", cfg.lid_size)), handle))
+
+    def base_parts(self) -> tuple[ShapePart, ...]:
+        cfg = self.cfg
+        bx, _, bz = cfg.base_size
+        hx, _, hz = cfg.base_handle
+        handle = ShapePart(ObjectShape("box", cfg.base_handle), ((bx + hx) / 2, 0.0, (bz - hz) / 2))
+        # A foot under the handle's end, on the table: pressed, the handle does not lever the
+        # base over its +x edge.
+        fx = cfg.base_foot
+        foot = ShapePart(
+            ObjectShape("box", (fx, cfg.base_handle[1], bz - hz)),
+            (bx / 2 + hx - fx / 2, 0.0, -hz / 2),
+        )
+        return (ShapePart(ObjectShape("box", cfg.base_size)), handle, foot)
+
+    def stop_xs(self) -> tuple[float, ...]:
+        return (-self.cfg.stop_x, self.cfg.stop_x)
+
+    def hinge_offset(self) -> np.ndarray:
+        _, by, bz = self.cfg.base_size
+        return np.array([0.0, by / 2 + self.cfg.hinge_gap, bz / 2])
+
+    def lift_offset(self) -> tuple[float, float]:
+        """The base's -y face and the underside of the lid's handle (relative to the hinge)."""
+        cfg = self.cfg
+        under = cfg.lid_size[2] / 2 + cfg.lid_handle_z - cfg.lid_handle[2] / 2
+        return -cfg.base_size[1] - cfg.hinge_gap, under
+
+    def hold_point(self) -> np.ndarray:
+        """1 cm above the base's handle, 2.5 cm in from its end (base frame)."""
+        bx, _, bz = self.cfg.base_size
+        return np.array([bx / 2 + self.cfg.base_handle[0] - 0.025, 0.0, bz / 2 + 0.01])
+
+    def start_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        cfg = self.cfg
+        c = self.base_centre()
+        top = c[2] + cfg.base_size[2] / 2
+        edge = c[1] + cfg.base_size[1] / 2 - cfg.lid_size[1] - cfg.lid_handle[1]
+        hold = c + self.hold_point()
+        return {  # the right hand above the lid handle's free edge, the left above the base's
+            "r": (np.array([c[0], edge - 0.08, top + 0.20]), PALM_TO_LEFT),
+            "l": (np.array([hold[0] + 0.02, hold[1], top + 0.24]), PALM_TO_ROBOTS),
+        }
 
 
 def _rot_axis(axis: np.ndarray, angle: float) -> np.ndarray:
