@@ -3,8 +3,10 @@
 Per step, for every copy (batched torch; shapes: N copies, F fingers, L keypoints, M surface
 points, K regions, S = 2^H state clusters, B obstacle boxes):
 1. the object-state cluster s from the learned hash of [current, goal] object point clouds;
-2. ContactQuery: per finger the nearest (keypoint, surface point) pair; contact when their
-   distance < delta_dist and the keypoint's contact force > delta_force; region k_f = xi(m_f);
+2. ContactQuery: a keypoint is in contact when it lies within delta_dist of a surface point
+   and presses with more than delta_force; a finger when one of its keypoints is, at region
+   k_f = xi(m_f) of that keypoint's nearest point m_f; the energy's keypoint l_f is the
+   finger's nearest to the surface;
 3. the coverage counter C (S, F, K) += 1 for every contact (never reset during training);
 4. S_contact = 1/F sum_f I_f g(C[s, f, k_f]) and R_contact = alpha [S_contact - S_max]_+;
 5. Phi_f = sum_m g(C[s, f, xi(m)]) w_dir w_occ exp(-|p_lf - p_m| / delta),
@@ -313,15 +315,27 @@ class ContactExplorer(Bonus):
         in contact (k_f is 0 elsewhere and unused).
         """
         n, f = dist.shape[0], self.num_fingers
+        other = self.finger_of[None, :] != torch.arange(f)[:, None]  # (F, L)
         masked = dist.unsqueeze(1).expand(n, f, -1).clone()
-        masked[:, self.finger_of[None, :] != torch.arange(f)[:, None]] = float("inf")
+        masked[:, other] = float("inf")
         # (N, F, L) with other fingers' keypoints masked out -> nearest keypoint per finger.
-        d_f, l_f = masked.min(dim=2)
-        contact = (d_f < self.delta_dist) & (force.gather(1, l_f) > self.delta_force)
+        _, l_f = masked.min(dim=2)
+        # The paper's contact is a keypoint's: within delta_dist of the surface points and
+        # pressing with more than delta_force. A finger is in contact when one of its keypoints
+        # is, at the region of that keypoint's nearest point (the nearest such keypoint if
+        # several). Asking it only of the finger's nearest keypoint misses contacts whenever a
+        # neighbour lies nearer to a sampled surface point than the keypoint that presses (Box
+        # Push's ball, 8 keypoints 0.11 m apart against points 0.15 m apart: 3 of 411 steps
+        # pushing the outer face were counted).
+        pressing = (dist < self.delta_dist) & (force > self.delta_force)  # (N, L)
+        masked[:, :, :] = torch.where(pressing, dist, float("inf")).unsqueeze(1)
+        masked[:, other] = float("inf")
+        d_c, l_c = masked.min(dim=2)
+        contact = torch.isfinite(d_c)
         k_f = torch.zeros_like(l_f)
         if contact.any():
             ni, fi = torch.nonzero(contact, as_tuple=True)
-            kp = kp_obj[ni, l_f[ni, fi]]  # (C, 3)
+            kp = kp_obj[ni, l_c[ni, fi]]  # (C, 3)
             pts = self.points0[None] * scale[ni, None, None]
             k_f[ni, fi] = self.regions[((pts - kp[:, None]) ** 2).sum(-1).argmin(dim=1)]
         return contact, k_f, l_f

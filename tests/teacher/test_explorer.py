@@ -99,6 +99,33 @@ def test_contact_query_finds_the_touched_region_and_needs_force():
     assert not contact.any()
 
 
+def test_a_finger_touches_where_its_pressing_keypoint_is_not_its_nearest_one():
+    """The contact is a keypoint's (within delta_dist and pressing): a finger whose keypoint
+    nearest to the surface does not press, while another of its keypoints presses within
+    delta_dist, touches at the pressing keypoint's region (Box Push's ball: a neighbour of the
+    pressing keypoint is often nearer to a sampled surface point)."""
+    ce = explorer()
+    kp = FAR.expand(2, 4, 3).clone()
+    kp[:, 0] = POINTS[0] + torch.tensor([0.0, 0, 0.001])  # nearest, region 0, no force
+    kp[:, 1] = POINTS[2] + torch.tensor([0.0, 0, 0.004])  # finger 0 too, region 1, pressing
+    force = torch.zeros(2, 4)
+    force[:, 1] = 1.0
+    ex = explore(kp, force)
+    local = ce.to_object_frame(ex)
+    contact, k_f, l_f = ce.contact_query(
+        ex["keypoint_distance"], ex["keypoint_force"], local["keypoints"], ex["object_scale"]
+    )
+    assert contact[:, 0].all() and not contact[:, 1].any()
+    assert (k_f[:, 0] == 1).all()  # the region the pressing keypoint touches
+    assert (l_f[:, 0] == 0).all()  # the energy still takes the finger's nearest keypoint
+    kp[:, 1, 2] = 0.02  # pressing, but beyond delta_dist of the surface: no contact
+    ex = explore(kp, force)
+    contact, _, _ = ce.contact_query(
+        ex["keypoint_distance"], ex["keypoint_force"], local["keypoints"], ex["object_scale"]
+    )
+    assert not contact.any()
+
+
 def test_novel_contact_pays_more_than_a_repeated_one():
     # One counter, so the hash's online statistics cannot move the copies between clusters.
     ce = explorer(use_energy=False, state_conditioned=False)
