@@ -220,6 +220,10 @@ class ContactExplorer(Bonus):
         n, f, k = ctx.num_envs, self.num_fingers, ctx.num_regions
         self.register_buffer("counts", torch.zeros(self.num_clusters, f, k, dtype=torch.float64))
         self.register_buffer("finger_of", ctx.keypoint_finger.clone())
+        # (F, L): 0 where the keypoint is the finger's, inf elsewhere (added to (N, 1, L) rows).
+        mine = ctx.keypoint_finger[None, :] == torch.arange(f)[:, None]
+        inf = torch.tensor(float("inf"))
+        self.register_buffer("_other_inf", torch.where(mine, 0.0, inf), persistent=False)
         self.register_buffer("regions", ctx.surface_regions.clone())
         idx = farthest_point_indices(ctx.surface_points, cfg.state_points)
         self.register_buffer("state_local", ctx.surface_points[idx].clone())  # (P, 3)
@@ -314,12 +318,8 @@ class ContactExplorer(Bonus):
         (N,) object size factor. The nearest surface point m_f is only looked up for fingers
         in contact (k_f is 0 elsewhere and unused).
         """
-        n, f = dist.shape[0], self.num_fingers
-        other = self.finger_of[None, :] != torch.arange(f)[:, None]  # (F, L)
-        masked = dist.unsqueeze(1).expand(n, f, -1).clone()
-        masked[:, other] = float("inf")
-        # (N, F, L) with other fingers' keypoints masked out -> nearest keypoint per finger.
-        _, l_f = masked.min(dim=2)
+        # (N, F, L) with other fingers' keypoints at inf -> nearest keypoint per finger.
+        _, l_f = (dist.unsqueeze(1) + self._other_inf).min(dim=2)
         # The paper's contact is a keypoint's: within delta_dist of the surface points and
         # pressing with more than delta_force. A finger is in contact when one of its keypoints
         # is, at the region of that keypoint's nearest point (the nearest such keypoint if
@@ -328,9 +328,7 @@ class ContactExplorer(Bonus):
         # Push's ball, 8 keypoints 0.11 m apart against points 0.15 m apart: 3 of 411 steps
         # pushing the outer face were counted).
         pressing = (dist < self.delta_dist) & (force > self.delta_force)  # (N, L)
-        masked[:, :, :] = torch.where(pressing, dist, float("inf")).unsqueeze(1)
-        masked[:, other] = float("inf")
-        d_c, l_c = masked.min(dim=2)
+        d_c, l_c = (dist.masked_fill(~pressing, float("inf")).unsqueeze(1) + self._other_inf).min(2)
         contact = torch.isfinite(d_c)
         k_f = torch.zeros_like(l_f)
         if contact.any():

@@ -60,9 +60,10 @@ class PPOConfig:
     # process of unit variance, eps_t = rho eps_(t-1) + sqrt(1 - rho^2) xi_t, drawn afresh at
     # every episode start, so the noise moves the agent along coherent paths (about
     # (1 + rho) / (1 - rho) steps long) instead of a random walk that stays where it started.
-    # Each action's marginal is still N(mu, std^2), the density PPO's ratio uses (colored
-    # noise in on-policy PPO: Hollenstein et al., AAAI 2024). None: the task's
-    # (`Task.ppo_noise_correlation`).
+    # Each action's marginal over the noise's past is still N(mu, std^2), the density PPO's
+    # ratio uses; given the previous step's noise it is N(mu + rho std eps, (1 - rho^2) std^2),
+    # so the ratio is an approximation, as in colored-noise PPO (Hollenstein et al., AAAI
+    # 2024). None: the task's (`Task.ppo_noise_correlation`).
     noise_correlation: float | None = None
 
 

@@ -118,12 +118,29 @@ def test_a_finger_touches_where_its_pressing_keypoint_is_not_its_nearest_one():
     assert contact[:, 0].all() and not contact[:, 1].any()
     assert (k_f[:, 0] == 1).all()  # the region the pressing keypoint touches
     assert (l_f[:, 0] == 0).all()  # the energy still takes the finger's nearest keypoint
-    kp[:, 1, 2] = 0.02  # pressing, but beyond delta_dist of the surface: no contact
-    ex = explore(kp, force)
-    contact, _, _ = ce.contact_query(
-        ex["keypoint_distance"], ex["keypoint_force"], local["keypoints"], ex["object_scale"]
-    )
+
+    def query(kp, force):
+        ex = explore(kp, force)
+        local = ce.to_object_frame(ex)
+        return ce.contact_query(
+            ex["keypoint_distance"], ex["keypoint_force"], local["keypoints"], ex["object_scale"]
+        )
+
+    # Both of finger 0's keypoints pressing: the nearer one's region.
+    force[:, 0] = 1.0
+    contact, k_f, _ = query(kp, force)
+    assert contact[:, 0].all() and (k_f[:, 0] == 0).all()
+    # Pressing, but beyond delta_dist of the surface: no contact.
+    kp[:, :2, 2] = 0.02
+    contact, _, _ = query(kp, force)
     assert not contact.any()
+    # Another finger's keypoint pressing near finger 0's nearest one counts for that finger only.
+    kp[:, 0, 2] = 0.001
+    kp[:, 2] = POINTS[3] + torch.tensor([0.0, 0, 0.002])
+    force[:] = 0.0
+    force[:, 2] = 1.0
+    contact, k_f, _ = query(kp, force)
+    assert not contact[:, 0].any() and contact[:, 1].all() and (k_f[:, 1] == 1).all()
 
 
 def test_novel_contact_pays_more_than_a_repeated_one():
