@@ -19,12 +19,12 @@ from __future__ import annotations
 import pipeline  # noqa: F401  (first: sets the OpenMP spin before torch loads it)
 import argparse
 import json
-import math
 from pathlib import Path
 
 import torch
 
 from pipeline.sim.batch import BatchedSim
+from pipeline.teacher.ppo import ar1_step
 
 
 def discovery(num_envs: int, rho: float, policy, seed: int) -> dict[str, dict[str, float]]:
@@ -43,7 +43,7 @@ def discovery(num_envs: int, rho: float, policy, seed: int) -> dict[str, dict[st
         for t in range(sim.cfg.episode_steps):
             if t:
                 xi = torch.randn(num_envs, 2, generator=gen)
-                eps = rho * eps + math.sqrt(1 - rho * rho) * xi if rho > 0 else xi
+                eps = ar1_step(eps, xi, rho)  # rho 0: white
             if policy is None:
                 mu, std = torch.zeros(num_envs, 2), torch.ones(num_envs, 2)
             else:

@@ -67,6 +67,12 @@ class PPOConfig:
     noise_correlation: float | None = None
 
 
+def ar1_step(eps: torch.Tensor, xi: torch.Tensor, rho: float) -> torch.Tensor:
+    """The next value of a unit-variance AR(1) noise: rho eps + sqrt(1 - rho^2) xi, with xi a
+    fresh standard normal draw (`PPOConfig.noise_correlation`)."""
+    return rho * eps + math.sqrt(1.0 - rho * rho) * xi
+
+
 # Log std range of a state-dependent std (above 1.65, actions in [-1, 1] mostly saturate).
 LOG_STD_RANGE = (-5.0, 0.5)
 
@@ -234,10 +240,8 @@ class PPO:
         xi = torch.randn_like(mu)
         rho = self.cfg.noise_correlation
         if rho > 0.0:
-            if self.noise is None or self.noise.shape != xi.shape:
-                self.noise = xi
-            else:
-                self.noise = rho * self.noise + math.sqrt(1.0 - rho * rho) * xi
+            fresh = self.noise is None or self.noise.shape != xi.shape
+            self.noise = xi if fresh else ar1_step(self.noise, xi, rho)
             xi = self.noise
         action = mu + xi * log_std.exp()
         logp = self.model.log_prob(mu, log_std, action)

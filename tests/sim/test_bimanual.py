@@ -329,22 +329,29 @@ def test_a_scripted_lift_opens_the_box(box):
     a quarter turn and the base upright on the table for 17 steps."""
     sim = BatchedSim(box, num_envs=4, seed=0, threads=1)
     sim.reset()
-    policy = LiftLid(sim)
-    done = np.zeros(4, dtype=bool)
-    won = np.zeros(4, dtype=bool)
-    for _ in range(box.cfg.episode_steps):
+    won = _openings(sim, LiftLid(sim))
+    assert won >= 3, f"{won} of 4 opened"
+
+
+def _openings(sim, policy) -> int:
+    """Copies a scripted lift opens in one episode; every success has the lid within the
+    tolerance of the target angle under the gate, and no copy goes unstable."""
+    task, n = sim.task, sim.num_envs
+    done = np.zeros(n, dtype=bool)
+    won = np.zeros(n, dtype=bool)
+    for _ in range(task.cfg.episode_steps):
         res = sim.step(policy())
         new = res.success.numpy() & ~done
         if new.any():
-            theta = res.reward_terms["progress"].numpy()[new] * box.cfg.target_angle
-            assert (np.abs(theta - box.cfg.target_angle) < box.cfg.angle_tolerance).all()
+            theta = res.reward_terms["progress"].numpy()[new] * task.cfg.target_angle
+            assert (np.abs(theta - task.cfg.target_angle) < task.cfg.angle_tolerance).all()
             assert res.reward_terms["gate"].numpy()[new].all()
         won |= new
         done |= (res.terminated | res.truncated).numpy()
         if done.all():
             break
-    assert int(won.sum()) >= 3, f"{int(won.sum())} of 4 opened"
     assert res.info["unstable_resets"] == 0
+    return int(won.sum())
 
 
 def test_the_opening_gate_and_each_hands_reach(box):
@@ -430,18 +437,5 @@ def test_a_scripted_lift_opens_the_waffle_iron(waffle):
     sim.reset()
     policy = LiftLid(sim)
     assert policy.inward == WaffleOpening.lift_lid["inward"] > 0 and policy.hold_left
-    done = np.zeros(n, dtype=bool)
-    won = np.zeros(n, dtype=bool)
-    for _ in range(waffle.cfg.episode_steps):
-        res = sim.step(policy())
-        new = res.success.numpy() & ~done
-        if new.any():
-            theta = res.reward_terms["progress"].numpy()[new] * waffle.cfg.target_angle
-            assert (np.abs(theta - waffle.cfg.target_angle) < waffle.cfg.angle_tolerance).all()
-            assert res.reward_terms["gate"].numpy()[new].all()
-        won |= new
-        done |= (res.terminated | res.truncated).numpy()
-        if done.all():
-            break
-    assert int(won.sum()) >= 7, f"{int(won.sum())} of {n} opened"
-    assert res.info["unstable_resets"] == 0
+    won = _openings(sim, policy)
+    assert won >= 7, f"{won} of {n} opened"
