@@ -22,7 +22,7 @@ import torch
 
 from pipeline.sim.batch import BatchedSim
 from pipeline.teacher.bonuses import explore_context, make_bonus
-from pipeline.teacher.explorer import EXPLORE_KEYS, ContactExplorerConfig
+from pipeline.teacher.explorer import ContactExplorerConfig, explore_rows
 
 
 def main() -> None:
@@ -60,7 +60,7 @@ def main() -> None:
                 res = sim.step(a)
                 t1 = time.perf_counter()
                 done = res.terminated | res.truncated
-                ex = {key: res.explore[key] for key in EXPLORE_KEYS}
+                ex = explore_rows(res.explore)
                 t2 = time.perf_counter()
                 per_step.compute(ex, done, obs[-1], a)
                 t3 = time.perf_counter()

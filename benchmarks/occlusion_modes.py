@@ -29,7 +29,7 @@ import torch
 from pipeline.sim.batch import BatchedSim
 from pipeline.sim.scripted import HookAndLift
 from pipeline.teacher.bonuses import explore_context, make_bonus
-from pipeline.teacher.explorer import EXPLORE_KEYS
+from pipeline.teacher.explorer import explore_rows
 
 
 def main() -> None:
@@ -73,7 +73,7 @@ def main() -> None:
         t0 = time.perf_counter()
         res = sim.step(a)
         times["step"].append(time.perf_counter() - t0)
-        ex = {k: res.explore[k] for k in EXPLORE_KEYS}
+        ex = explore_rows(res.explore)
         s, local, scale, contact, _, l_f = bonus._clusters_and_contacts(ex, False)
         n, f = contact.shape
         kp = local["keypoints"].gather(1, l_f[..., None].expand(n, f, 3))

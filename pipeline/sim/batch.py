@@ -5,12 +5,13 @@ controller. Physics and the per-copy reads (one `sensordata` copy) run in worker
 (`mj_step` releases the GIL); everything per step that is not MuJoCo (surface transforms,
 rewards) is batched torch, so it moves to a GPU unchanged, except the keypoint-to-surface
 distances: one batched Open3D nearest-neighbour query (a KD-tree over the canonical surface
-points) on the CPU.
+points; one per target part of an articulated object) on the CPU.
 """
 
 from __future__ import annotations
 
 import copy
+import itertools
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -94,6 +95,9 @@ class LazyGroup(Mapping):
     def __len__(self) -> int:
         return len(self._values) + len(self._lazy)
 
+    def __contains__(self, key: object) -> bool:  # without computing a lazy entry
+        return key in self._values or key in self._lazy
+
 
 class BatchedSim:
     """N seeded copies of one task with auto-reset; `step` takes (N, A) actions in [-1, 1]."""
@@ -154,15 +158,58 @@ class BatchedSim:
         self.steps = torch.zeros(n, dtype=torch.long)
         self.prev_action = torch.zeros(n, self.task.action_dim)
         self.reward_state = RewardState.create(n, self.task.num_keypoints, self.cfg)
-        surf = self.task.surface
-        self.surface_points = torch.as_tensor(np.array(surf.points), dtype=torch.float32)
-        self.surface_normals = torch.as_tensor(np.array(surf.normals), dtype=torch.float32)
-        self.surface_regions = torch.as_tensor(np.array(surf.regions), dtype=torch.long)
-        self._surface_index = SurfaceIndex(self.surface_points)  # in the object's frame
+        # The object's surface: every target part's canonical points in that part's own frame,
+        # concatenated in part order (the target's first), with the part of each point; the
+        # regions are numbered across the parts (the target's, then the next part's, ...).
+        surfs = self.task.part_surfaces
+        self.num_parts = len(surfs)
+        self.surface_points = torch.as_tensor(
+            np.concatenate([s.points for s in surfs]), dtype=torch.float32
+        )
+        self.surface_normals = torch.as_tensor(
+            np.concatenate([s.normals for s in surfs]), dtype=torch.float32
+        )
+        first = np.cumsum([0] + [s.num_regions for s in surfs[:-1]])
+        self.surface_regions = torch.as_tensor(
+            np.concatenate([s.regions + k for s, k in zip(surfs, first, strict=True)]),
+            dtype=torch.long,
+        )
+        self.surface_part = torch.as_tensor(
+            np.concatenate([np.full(s.num_points, p) for p, s in enumerate(surfs)]),
+            dtype=torch.long,
+        )
+        self._point_offsets = [int(k) for k in np.cumsum([0] + [s.num_points for s in surfs])]
+        # One KD-tree per part, each in its part's frame (the target's: the object's frame).
+        self._surface_indexes = [
+            SurfaceIndex(self.surface_points[a:b])
+            for a, b in itertools.pairwise(self._point_offsets)
+        ]
+        self._surface_index = self._surface_indexes[0]
+        self._part_reads = [p.reads for p in self.task.object_parts]
+        self.part_goal = np.zeros((n, self.num_parts, 7))  # `Task.part_goals`, per reset
+        self.surface_layout = self._layout()
         self.keypoint_finger = torch.as_tensor(self.task.kp_finger, dtype=torch.long)
         self.keypoint_is_tip = torch.as_tensor(self.task.kp_tip, dtype=torch.bool)
         self._unstable = np.zeros(n, dtype=bool)
         self._obs: dict[str, torch.Tensor] = {}
+
+    def _layout(self) -> torch.Tensor:
+        """(M, 3) the surface points of every part placed as the parts stand in the built
+        model (the opening tasks: the lid closed on the base), in the target's frame: for
+        pictures (`coverage.png`). A one-part task's canonical points."""
+        if self.num_parts == 1:
+            return self.surface_points
+        m = self.task.model
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        ids = self.task.part_body_ids
+        pos, rot = d.xpos[ids], d.xmat[ids].reshape(-1, 3, 3)
+        out = []
+        for p in range(self.num_parts):
+            a, b = self._point_offsets[p], self._point_offsets[p + 1]
+            world = self.surface_points[a:b].double().numpy() @ rot[p].T + pos[p]
+            out.append((world - pos[0]) @ rot[0])
+        return torch.as_tensor(np.concatenate(out), dtype=torch.float32)
 
     # ----- threads --------------------------------------------------------------------------
     def _map(self, fn: Callable[[int], None], ids: np.ndarray | None = None) -> None:
@@ -211,6 +258,8 @@ class BatchedSim:
             self.size_scale[i] = self.task.randomize_copy(self.task.model, m, rng)
         self.task.setup_copy(self.task.model, m, rng, self.dr)
         self.goal[i] = self.task.reset_copy(m, d, rng)
+        if self.num_parts > 1:
+            self.part_goal[i] = self.task.part_goals(d, self.goal[i])
         self.controller.reset_copy(i, d)
         for w in _HEALTH_WARNINGS:
             d.warning[w].number = 0
@@ -229,6 +278,8 @@ class BatchedSim:
         reads are otherwise only taken, and turned into torch, at a reset.
         """
         self.task.read_static(self.models[i], self.datas[i], self.buf, i)
+        if self.num_parts > 1:  # the other parts' goals: where they stand now
+            self.part_goal[i] = self.task.part_goals(self.datas[i], self.goal[i])
         self._static_t = None
 
     def _step_copy(self, i: int) -> None:
@@ -288,6 +339,8 @@ class BatchedSim:
                 [st["obstacle_pos"], st["obstacle_size"], st["obstacle_mat"]], 2
             )
             st["scale"] = torch.from_numpy(self.size_scale).float()[:, None, None]
+            if self.num_parts > 1:
+                st["part_goal"] = torch.from_numpy(self.part_goal).float()
             self._static_t = st
         r.update(self._static_t)
         moving = self.task.moving_obstacle_index
@@ -300,6 +353,11 @@ class BatchedSim:
         ps, vs = self._pose_span, self._vel_span
         r["obj_pose"] = sens[:, ps] if ps else torch.cat([r["obj_pos"], r["obj_quat"]], dim=1)
         r["obj_vel"] = sens[:, vs] if vs else torch.cat([r["obj_linvel"], r["obj_angvel"]], 1)
+        if self.num_parts > 1:  # (N, P, 7) and (N, P, 3, 3): every part's pose, axes as rows
+            r["part_pose"] = torch.stack(
+                [torch.cat([r[f"{k}_pos"], r[f"{k}_quat"]], 1) for k in self._part_reads], 1
+            )
+            r["part_axes"] = torch.stack([r[f"{k}_axes"] for k in self._part_reads], 1)
         return r
 
     def _observe(self, ids: torch.Tensor | None = None) -> None:
@@ -307,7 +365,9 @@ class BatchedSim:
 
         Distances are taken in each object's frame against the canonical points, so the
         (N, M, 3) world surface is only built when a consumer asks for it (`explore`). With
-        `ids` (the copies just reset) only their rows are recomputed.
+        `ids` (the copies just reset) only their rows are recomputed. `kp_dist` and `nearest`
+        are the target's (the task's reward reads them); with several target parts,
+        `obj_dist` and `obj_nearest` are the nearest over every part's surface (`explore`).
         """
         r = self._reads()
         pose, scale = r["obj_pose"], r["scale"]
@@ -321,15 +381,51 @@ class BatchedSim:
             nearest[ids], dist[ids] = self._distances(
                 r["kp_pos"][ids], pose[ids], rot[ids], scale[ids]
             )
+        prev = self._obs
         self._obs = {"reads": r, "rot": rot, "scale": scale, "nearest": nearest, "kp_dist": dist}
+        if self.num_parts == 1:
+            return
+        part_rot = r["part_axes"].transpose(-1, -2)  # (N, P, 3, 3): columns, each part's axes
+        if ids is None:
+            obj_nearest, obj_dist = self._part_distances(
+                r["kp_pos"], r["part_pose"], part_rot, scale, nearest, dist
+            )
+        else:
+            obj_nearest, obj_dist = prev["obj_nearest"].clone(), prev["obj_dist"].clone()
+            obj_nearest[ids], obj_dist[ids] = self._part_distances(
+                r["kp_pos"][ids],
+                r["part_pose"][ids],
+                part_rot[ids],
+                scale[ids],
+                nearest[ids],
+                dist[ids],
+            )
+        self._obs |= {"part_rot": part_rot, "obj_nearest": obj_nearest, "obj_dist": obj_dist}
 
-    def _distances(self, kp, pose, rot, scale) -> tuple[torch.Tensor, torch.Tensor]:
-        """(n, L) index of each keypoint's nearest surface point and the distance to it."""
+    def _part_distances(self, kp, part_pose, part_rot, scale, nearest, dist):
+        """(n, L) each keypoint's nearest point over every part's surface (its index in the
+        concatenated surface) and the distance to it, from the target's (`nearest`, `dist`):
+        each part's KD-tree queried in that part's frame."""
+        idx, d = [nearest], [dist]
+        for p in range(1, self.num_parts):
+            i_p, d_p = self._distances(
+                kp, part_pose[:, p], part_rot[:, p], scale, self._surface_indexes[p]
+            )
+            idx.append(i_p + self._point_offsets[p])
+            d.append(d_p)
+        best, part = torch.stack(d).min(dim=0)  # ties: the earlier part (the target first)
+        return torch.stack(idx).gather(0, part[None])[0], best
+
+    def _distances(self, kp, pose, rot, scale, index=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(n, L) index of each keypoint's nearest surface point and the distance to it (the
+        target's surface, or that of `index`, a part's KD-tree)."""
         kp_obj = torch.bmm(kp - pose[:, None, :3], rot)  # rot's columns: the object's axes
         if self.dr:  # sizes are randomised: canonical points times the copy's scale
             kp_obj = kp_obj / scale
         n, L = kp_obj.shape[:2]
-        nearest, d2 = self._surface_index.query(kp_obj.reshape(n * L, 3))
+        nearest, d2 = (self._surface_index if index is None else index).query(
+            kp_obj.reshape(n * L, 3)
+        )
         dist = d2.view(n, L).clamp(min=0.0).sqrt()
         return nearest.view(n, L), dist * scale[:, :, 0] if self.dr else dist
 
@@ -338,37 +434,64 @@ class BatchedSim:
         """What exploration bonuses read (world frame, metres, newtons).
 
         keypoints (N, L, 3), keypoint_normals (N, L, 3), keypoint_force (N, L) contact force with
-        the target, keypoint_distance (N, L) to the nearest surface point, keypoint_nearest
+        the object, keypoint_distance (N, L) to the nearest surface point, keypoint_nearest
         (N, L) its index, surface_points / surface_normals (N, M, 3), object_pose (N, 7),
         object_rot (N, 3, 3) and object_scale (N,) (domain-randomised size; canonical points
         times scale, rotated, plus position = world points), goal_pose (N, 7), obstacles
         (N, B, 15) boxes as centre (3), half sizes (3) and row-major rotation matrix (9).
         The world surface is computed on first access.
+
+        With several target parts (the opening tasks' lid and base) the surface is every
+        part's (`surface_part`: the part of each point), the distance, nearest point and
+        force are over all parts, object_* and goal_pose stay the target's, and part_pose
+        (N, P, 7), part_rot (N, P, 3, 3) and part_goal (N, P, 7) (`Task.part_goals`) give each
+        part's pose, rotation (columns: its axes) and goal, the target's first.
         """
         o, r = self._obs, self._obs["reads"]
         pose, rot, scale = r["obj_pose"], o["rot"], o["scale"]
         pts, nrm = self.surface_points, self.surface_normals
+        multi = self.num_parts > 1
 
         def points() -> torch.Tensor:
+            if multi:
+                return self._part_cat(pts[None] * scale, o["part_rot"], r["part_pose"])
             return torch.einsum("nij,nmj->nmi", rot, pts[None] * scale) + pose[:, None, :3]
 
         def normals() -> torch.Tensor:
+            if multi:
+                return self._part_cat(nrm.expand(len(rot), -1, -1), o["part_rot"], None)
             return torch.einsum("nij,mj->nmi", rot, nrm)
 
         eager = {
             "keypoints": r["kp_pos"],
             "keypoint_normals": r["kp_normal"],
             "keypoint_force": r["kp_force"],
-            "keypoint_distance": o["kp_dist"],
-            "keypoint_nearest": o["nearest"],
+            "keypoint_distance": o["obj_dist"] if multi else o["kp_dist"],
+            "keypoint_nearest": o["obj_nearest"] if multi else o["nearest"],
             "object_pose": pose,
             "object_rot": rot,
             "object_scale": scale[:, 0, 0],
             "goal_pose": r["goal_pose"],
             "obstacles": r["obstacles"],
         }
+        if multi:
+            eager |= {
+                "part_pose": r["part_pose"],
+                "part_rot": o["part_rot"],
+                "part_goal": r["part_goal"],
+            }
         lazy = {"surface_points": points, "surface_normals": normals}
         return LazyGroup(eager, lazy)
+
+    def _part_cat(self, local: torch.Tensor, rot: torch.Tensor, pose: torch.Tensor | None):
+        """(N, M, 3) each part's block of `local` (N, M, 3) rotated by its rot (N, P, 3, 3),
+        plus its position (pose (N, P, 7); None: directions), concatenated."""
+        out = []
+        for p in range(self.num_parts):
+            a, b = self._point_offsets[p], self._point_offsets[p + 1]
+            w = torch.einsum("nij,nmj->nmi", rot[:, p], local[:, a:b])
+            out.append(w if pose is None else w + pose[:, p, None, :3])
+        return torch.cat(out, 1)
 
     def _result(
         self, reward, terms, success, terminated, truncated, info, explore=None

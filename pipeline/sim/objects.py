@@ -198,6 +198,14 @@ class CompositeShape:
             factor *= 2.0
 
 
+def shape_area(shape: ObjectShape | CompositeShape) -> float:
+    """Surface area (m^2): a composite's is its primitives' sum (faces inside another part
+    counted: what `surface_samples` spreads its points over before dropping those)."""
+    if isinstance(shape, CompositeShape):
+        return float(sum(p.shape.mesh().area for p in shape.parts))
+    return float(shape.mesh().area)
+
+
 @dataclass(frozen=True, eq=False)
 class SurfaceModel:
     """Object surface as the paper's ContactExplorer needs it (canonical object frame)."""

@@ -232,6 +232,7 @@ def explore_context(sim) -> ExploreContext:
         action_dim=sim.task.action_dim,
         kernel_scale=cfg.kernel_scale,
         hash_bits=cfg.state_hash_bits,
+        surface_part=sim.surface_part if sim.num_parts > 1 else None,
     )
 
 

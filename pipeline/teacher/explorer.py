@@ -12,11 +12,19 @@ points, K regions, S = 2^H state clusters, B obstacle boxes):
 5. Phi_f = sum_m g(C[s, f, xi(m)]) w_dir w_occ exp(-|p_lf - p_m| / delta),
    S_energy = 1/F sum_f Phi_f and R_energy = beta [S_energy - S_max]_+,
 with the episodic maxima restarting at each episode's start.
+
+An articulated object (the opening tasks' lid and base) has several target parts, each a
+rigid body with its own canonical surface (`ExploreContext.surface_part`): the surface is the
+parts' points, each in its own frame, and the regions are numbered across them; keypoints and
+boxes are taken into each part's frame, every part's energy terms are concatenated along the
+region axis, a contact's region is that of its nearest point over all parts, and the state
+hash sees every part's points moved by its pose (current and goal).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Literal
@@ -81,6 +89,11 @@ class ExploreContext:
     action_dim: int
     kernel_scale: float = 0.03
     hash_bits: int = 5  # H of the object-state hash when the explorer's config leaves it open
+    # (M,) the target part of each surface point (None: one part), the parts in order, each a
+    # block of points whose regions are one block of region numbers (the first part's first);
+    # each part's points are in its own frame, and the explore rows then carry `part_pose`,
+    # `part_rot` and `part_goal` (`BatchedSim.explore`).
+    surface_part: torch.Tensor | None = None
 
 
 def count_weight(c: torch.Tensor, kind: str) -> torch.Tensor:
@@ -156,7 +169,69 @@ EXPLORE_KEYS = (
     "object_scale",
     "goal_pose",
     "obstacles",
+    "part_pose",  # these three only with several target parts
+    "part_rot",
+    "part_goal",
 )
+
+
+def explore_rows(explore: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The `EXPLORE_KEYS` entries an explore group has (what a rollout keeps of each step)."""
+    return {k: explore[k] for k in EXPLORE_KEYS if k in explore}
+
+
+def _pick(x: torch.Tensor, l_f: torch.Tensor) -> torch.Tensor:
+    """Rows of x (R, L, 3), or (R, P, L, 3) per target part, at each finger's keypoint l_f
+    (R, F): (R, F, 3) or (R, P, F, 3)."""
+    if x.dim() == 3:
+        return x.gather(1, l_f[..., None].expand(-1, -1, 3))
+    return x.gather(2, l_f[:, None, :, None].expand(-1, x.shape[1], -1, 3))
+
+
+class SurfacePart(torch.nn.Module):
+    """One target part's canonical surface (its own frame) and the per-point constants of
+    `ContactExplorer.region_energy`: non-persistent buffers, rebuilt from the context.
+
+    pts, nrm (M_p, 3); regions (M_p,) in [0, k) (the part's own numbering); `offset`: the
+    number of its first region in the whole object's.
+    """
+
+    def __init__(
+        self, pts: torch.Tensor, nrm: torch.Tensor, regions: torch.Tensor, k: int, offset=0
+    ):
+        super().__init__()
+        self.num_regions, self.offset = k, offset
+        self.register_buffer("regions", regions.clone(), persistent=False)
+        sizes = torch.bincount(regions, minlength=k).clamp(min=1).float()
+        self.register_buffer("_region_size", sizes[:, None], persistent=False)  # (K, 1)
+        onehot = torch.nn.functional.one_hot(regions, k).float()  # (M, K)
+        self.register_buffer("_region_onehot", onehot, persistent=False)
+        self.register_buffer("points0", pts.clone(), persistent=False)
+        self.register_buffer("normals0", nrm.clone(), persistent=False)
+        # Right-hand sides of the pairwise products in `energy` (q: a keypoint / scale):
+        # |q - p|^2 = [q, |q|^2, 1] . [-2p, 1, |p|^2] and (q - p).n = [q, 1] . [n, -p.n].
+        ones = torch.ones(1, len(pts))
+        self.register_buffer(
+            "_rhs_d2", torch.cat([-2 * pts.T, ones, (pts * pts).sum(-1)[None]]), persistent=False
+        )
+        self.register_buffer(
+            "_rhs_n", torch.cat([nrm.T, -(pts * nrm).sum(-1)[None]]), persistent=False
+        )
+        self.register_buffer("_rhs_kn", -nrm.T.contiguous(), persistent=False)
+        self.register_buffer("_centers0", (onehot.T @ pts) / self._region_size, persistent=False)
+        # Corners of each region's bounding box (K, 8, 3): the occlusion test clears a whole
+        # region against a box when all of them are beyond one of the box's face planes.
+        lo = torch.stack([pts[regions == r].amin(0) for r in range(k)])
+        hi = torch.stack([pts[regions == r].amax(0) for r in range(k)])
+        corner = torch.tensor([[i, j, m] for i in (0, 1) for j in (0, 1) for m in (0, 1)])
+        self.register_buffer(
+            "_region_corners0", lo[:, None] + corner * (hi - lo)[:, None], persistent=False
+        )
+
+    @property
+    def extent(self) -> float:
+        """The part's largest extent (m)."""
+        return float((self.points0.max(0).values - self.points0.min(0).values).max())
 
 
 class Bonus(torch.nn.Module):
@@ -225,8 +300,28 @@ class ContactExplorer(Bonus):
         inf = torch.tensor(float("inf"))
         self.register_buffer("_other_inf", torch.where(mine, 0.0, inf), persistent=False)
         self.register_buffer("regions", ctx.surface_regions.clone())
-        idx = farthest_point_indices(ctx.surface_points, cfg.state_points)
+        # The target parts: (start, stop) of each one's points, and its surface constants.
+        self.part_spans = self._part_spans(ctx)
+        self.num_parts = len(self.part_spans)
+        pts, nrm = ctx.surface_points.float(), ctx.surface_normals.float()
+        surfaces, first = [], 0
+        for p, (a, b) in enumerate(self.part_spans):
+            reg = ctx.surface_regions[a:b]
+            last = k if p == self.num_parts - 1 else int(reg.max()) + 1
+            if int(reg.min()) < first or int(reg.max()) >= last:
+                raise ValueError("each target part's regions must follow the previous part's")
+            surfaces.append(SurfacePart(pts[a:b], nrm[a:b], reg - first, last - first, first))
+            first = last
+        self.surfaces = torch.nn.ModuleList(surfaces)
+        # The hash's points: an FPS subset of each part's surface (the parts' subsets in order).
+        fps = [
+            farthest_point_indices(ctx.surface_points[a:b], cfg.state_points) + a
+            for a, b in self.part_spans
+        ]
+        idx = torch.cat(fps)
         self.register_buffer("state_local", ctx.surface_points[idx].clone())  # (P, 3)
+        ends = itertools.accumulate(len(i) for i in fps)
+        self._state_spans = list(itertools.pairwise([0, *ends]))  # each part's hash points
         # Episodic maxima: (N,) per copy, or (N, S, F) per copy, cluster and finger (the
         # energy's (N, S, L) per keypoint under `cluster_keypoint`).
         shape = (n,) if cfg.max_scope == "episode" else (n, self.num_clusters, f)
@@ -239,34 +334,7 @@ class ContactExplorer(Bonus):
         share = 1.0 / (f * per_finger[ctx.keypoint_finger])
         self.register_buffer("_kp_share", share, persistent=False)
         self.register_buffer("cluster_seen", torch.zeros(self.num_clusters, dtype=torch.bool))
-        sizes = torch.bincount(ctx.surface_regions, minlength=k).clamp(min=1).float()
-        self.register_buffer("_region_size", sizes[:, None], persistent=False)  # (K, 1)
-        onehot = torch.nn.functional.one_hot(ctx.surface_regions, k).float()  # (M, K)
-        self.register_buffer("_region_onehot", onehot, persistent=False)
-        # Canonical surface (object frame) and the per-point constants of `energy`.
-        pts, nrm = ctx.surface_points.float(), ctx.surface_normals.float()
-        size = float((pts.max(0).values - pts.min(0).values).max())  # the object's largest extent
-        self.register_buffer("points0", pts.clone(), persistent=False)
-        self.register_buffer("normals0", nrm.clone(), persistent=False)
-        # Right-hand sides of the pairwise products in `energy` (q: a keypoint / scale):
-        # |q - p|^2 = [q, |q|^2, 1] . [-2p, 1, |p|^2] and (q - p).n = [q, 1] . [n, -p.n].
-        ones = torch.ones(1, len(pts))
-        self.register_buffer(
-            "_rhs_d2", torch.cat([-2 * pts.T, ones, (pts * pts).sum(-1)[None]]), persistent=False
-        )
-        self.register_buffer(
-            "_rhs_n", torch.cat([nrm.T, -(pts * nrm).sum(-1)[None]]), persistent=False
-        )
-        self.register_buffer("_rhs_kn", -nrm.T.contiguous(), persistent=False)
-        self.register_buffer("_centers0", (onehot.T @ pts) / self._region_size, persistent=False)
-        # Corners of each region's bounding box (K, 8, 3): the occlusion test clears a whole
-        # region against a box when all of them are beyond one of the box's face planes.
-        lo = torch.stack([pts[ctx.surface_regions == r].amin(0) for r in range(k)])
-        hi = torch.stack([pts[ctx.surface_regions == r].amax(0) for r in range(k)])
-        corner = torch.tensor([[i, j, m] for i in (0, 1) for j in (0, 1) for m in (0, 1)])
-        self.register_buffer(
-            "_region_corners0", lo[:, None] + corner * (hi - lo)[:, None], persistent=False
-        )
+        size = max(sp.extent for sp in self.surfaces)  # the largest part's largest extent
         self.hash = (
             StateHash(
                 2 * 3 * len(idx), cfg.hash, seed=seed, min_std=cfg.hash.min_std_fraction * size
@@ -278,32 +346,66 @@ class ContactExplorer(Bonus):
         self.energy_chunk = 1024  # (copy, finger) rows per pass of `compute_rollout`'s energy
         self._goal_cache: tuple[torch.Tensor | None, torch.Tensor | None] = (None, None)
 
+    @staticmethod
+    def _part_spans(ctx: ExploreContext) -> list[tuple[int, int]]:
+        """(start, stop) of each target part's points in the context's surface."""
+        m, part = len(ctx.surface_points), ctx.surface_part
+        if part is None:
+            return [(0, m)]
+        sizes = torch.bincount(part)
+        blocks = torch.repeat_interleave(torch.arange(len(sizes)), sizes)
+        if len(part) != m or (sizes == 0).any() or not torch.equal(part, blocks):
+            raise ValueError("surface_part must number the points' parts 0, 1, ... in blocks")
+        return list(itertools.pairwise([0, *itertools.accumulate(sizes.tolist())]))
+
+    # The target part's (the first) surface constants, as one-part code and tests read them.
+    @property
+    def points0(self) -> torch.Tensor:
+        return self.surfaces[0].points0
+
+    @property
+    def _region_corners0(self) -> torch.Tensor:
+        return self.surfaces[0]._region_corners0
+
     # ----- pieces, each testable on hand-made inputs ------------------------------------------
     def object_state(
         self, object_pose: torch.Tensor, goal_pose: torch.Tensor, object_rot=None
     ) -> torch.Tensor:
         """(N, 2*P*3) [current, goal] object point clouds: canonical points moved by each pose
-        (`object_rot` (N, 3, 3), when given, saves converting the current quaternion)."""
-        rot = quat_to_mat(object_pose[:, 3:]) if object_rot is None else object_rot
-        current = self._cloud(rot, object_pose[:, :3])
+        (`object_rot` (N, 3, 3), when given, saves converting the current quaternion).
+
+        With several target parts the poses are each part's, (N, parts, 7) and rot (N, parts,
+        3, 3): every part's hash points moved by its own pose, the parts in order."""
+        rot = quat_to_mat(object_pose[..., 3:]) if object_rot is None else object_rot
+        current = self._cloud(rot, object_pose[..., :3])
         return torch.cat([current, self._goal_cloud(goal_pose)], dim=1).reshape(
             object_pose.shape[0], -1
         )
 
     def _cloud(self, rot: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
-        """(N, P, 3) the hash's canonical points rotated by rot (N, 3, 3), moved to pos (N, 3)."""
-        return torch.matmul(rot, self.state_local.T).transpose(1, 2) + pos[:, None]
+        """(N, P, 3) the hash's canonical points rotated by rot (N, 3, 3), moved to pos (N, 3);
+        per target part with rot (N, parts, 3, 3) and pos (N, parts, 3)."""
+        if rot.dim() == 3:
+            return torch.matmul(rot, self.state_local.T).transpose(1, 2) + pos[:, None]
+        return torch.cat(
+            [
+                torch.matmul(rot[:, p], self.state_local[a:b].T).transpose(1, 2) + pos[:, p, None]
+                for p, (a, b) in enumerate(self._state_spans)
+            ],
+            dim=1,
+        )
 
     def _goal_cloud(self, goal_pose: torch.Tensor) -> torch.Tensor:
         """(N, P, 3) goal clouds; goals change only at resets, so the last ones are reused."""
         key, cloud = self._goal_cache
         if key is None or key.shape != goal_pose.shape or not torch.equal(key, goal_pose):
-            cloud = self._cloud(quat_to_mat(goal_pose[:, 3:]), goal_pose[:, :3])
+            cloud = self._cloud(quat_to_mat(goal_pose[..., 3:]), goal_pose[..., :3])
             self._goal_cache = (goal_pose.clone(), cloud)
         return cloud
 
     def clusters(self, object_pose: torch.Tensor, goal_pose: torch.Tensor) -> torch.Tensor:
-        """(N,) state cluster of each copy (all 0 for the single-state ablation)."""
+        """(N,) state cluster of each copy (all 0 for the single-state ablation); the poses
+        as `object_state` takes them."""
         if self.hash is None:
             return torch.zeros(object_pose.shape[0], dtype=torch.long)
         return self.hash.hash(self.object_state(object_pose, goal_pose))
@@ -314,9 +416,10 @@ class ContactExplorer(Bonus):
         """Per finger: (contact (N, F) bool, region k_f (N, F), keypoint l_f (N, F)).
 
         dist, force: (N, L) keypoint to nearest surface point distance and the keypoint's
-        contact force with the target; kp_obj (N, L, 3) keypoints in the object frame; scale
-        (N,) object size factor. The nearest surface point m_f is only looked up for fingers
-        in contact (k_f is 0 elsewhere and unused).
+        contact force with the target; kp_obj (N, L, 3) keypoints in the object frame, or
+        (N, parts, L, 3) in each target part's frame (the nearest point is then every part's
+        nearest, in its frame); scale (N,) object size factor. The nearest surface point m_f
+        is only looked up for fingers in contact (k_f is 0 elsewhere and unused).
         """
         # (N, F, L) with other fingers' keypoints at inf -> nearest keypoint per finger.
         _, l_f = (dist.unsqueeze(1) + self._other_inf).min(dim=2)
@@ -333,10 +436,34 @@ class ContactExplorer(Bonus):
         k_f = torch.zeros_like(l_f)
         if contact.any():
             ni, fi = torch.nonzero(contact, as_tuple=True)
-            kp = kp_obj[ni, l_c[ni, fi]]  # (C, 3)
-            pts = self.points0[None] * scale[ni, None, None]
-            k_f[ni, fi] = self.regions[((pts - kp[:, None]) ** 2).sum(-1).argmin(dim=1)]
+            if kp_obj.dim() == 3:
+                kp = kp_obj[ni, l_c[ni, fi]]  # (C, 3)
+                pts = self.points0[None] * scale[ni, None, None]
+                k_f[ni, fi] = self.regions[((pts - kp[:, None]) ** 2).sum(-1).argmin(dim=1)]
+            else:
+                k_f[ni, fi] = self._nearest_regions(kp_obj[ni, :, l_c[ni, fi]], scale[ni])
         return contact, k_f, l_f
+
+    def _nearest_regions(self, kp: torch.Tensor, scale: torch.Tensor, chunk: int = 2048):
+        """(C,) region of the nearest surface point over every target part of keypoints kp
+        (C, parts, 3), each in each part's frame; scale (C,). Squared distances by one product
+        per part (`_rhs_d2`: (C, M_p), not (C, M_p, 3)), in chunks of contacts."""
+        out = []
+        for i in range(0, len(kp), chunk):
+            q = kp[i : i + chunk] / scale[i : i + chunk, None, None]  # canonical frames
+            best, region = None, None
+            for p, sp in enumerate(self.surfaces):
+                qp = q[:, p]
+                lhs = torch.cat([qp, (qp * qp).sum(-1, keepdim=True), torch.ones(len(qp), 1)], 1)
+                d2, m = (lhs @ sp._rhs_d2).min(dim=1)
+                r = sp.regions[m] + sp.offset
+                if best is None:
+                    best, region = d2, r
+                else:  # ties: the earlier part (the target first), as the simulation's
+                    nearer = d2 < best
+                    best, region = torch.where(nearer, d2, best), torch.where(nearer, r, region)
+            out.append(region)
+        return torch.cat(out)
 
     def g(self, c: torch.Tensor) -> torch.Tensor:
         return count_weight(c, self.cfg.count_weight)
@@ -353,7 +480,8 @@ class ContactExplorer(Bonus):
 
         Everything in the object frame, where the surface is the canonical one times `scale`:
         s (N,) clusters; kp, kp_normal (N, F, 3) the keypoint l_f and its outward normal;
-        scale (N,); obstacles (N, B, 15) boxes or None.
+        scale (N,); obstacles (N, B, 15) boxes or None. With several target parts, kp,
+        kp_normal (N, parts, F, 3) and obstacles (N, parts, B, 15) in each part's frame.
         """
         return (
             self.g(self.counts[s]).float() * self.region_energy(kp, kp_normal, scale, obstacles)
@@ -367,17 +495,43 @@ class ContactExplorer(Bonus):
         obstacles: torch.Tensor | None,
     ) -> torch.Tensor:
         """(N, F, K) the energy terms of `energy` summed per region, before the count weight
-        g(C[s, f, k]) (which is constant over a region)."""
+        g(C[s, f, k]) (which is constant over a region); with several target parts (kp
+        (N, parts, F, 3)) each part's terms against its own points, concatenated along K."""
+        if kp.dim() == 3:
+            return self._part_energy(self.surfaces[0], kp, kp_normal, scale, obstacles)
+        return torch.cat(
+            [
+                self._part_energy(
+                    sp,
+                    kp[:, p],
+                    kp_normal[:, p],
+                    scale,
+                    None if obstacles is None else obstacles[:, p],
+                )
+                for p, sp in enumerate(self.surfaces)
+            ],
+            dim=-1,
+        )
+
+    def _part_energy(
+        self,
+        sp: SurfacePart,
+        kp: torch.Tensor,
+        kp_normal: torch.Tensor,
+        scale: torch.Tensor,
+        obstacles: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """(N, F, K_p) `region_energy` against one part's surface, all in its frame."""
         n, f = kp.shape[:2]
         sc = scale[:, None, None]
         # In the frame scaled by 1/scale the surface is the canonical one: q = kp / scale,
         # |kp - s p| = s |q - p| and the direction terms do not change.
         q = (kp / sc).reshape(n * f, 3)
         ones = torch.ones(n * f, 1)
-        d2 = torch.cat([q, (q * q).sum(-1, keepdim=True), ones], 1) @ self._rhs_d2
+        d2 = torch.cat([q, (q * q).sum(-1, keepdim=True), ones], 1) @ sp._rhs_d2
         dist = d2.clamp_(min=1e-18).sqrt_()  # (N*F, M) |q - p|
-        w_obj = (torch.cat([q, ones], 1) @ self._rhs_n).div_(dist).clamp_(0.0, 1.0)
-        w_kp = (kp_normal.reshape(n * f, 3) @ self._rhs_kn).clamp_(0.0, 1.0)  # palm-facing
+        w_obj = (torch.cat([q, ones], 1) @ sp._rhs_n).div_(dist).clamp_(0.0, 1.0)
+        w_kp = (kp_normal.reshape(n * f, 3) @ sp._rhs_kn).clamp_(0.0, 1.0)  # palm-facing
         rate = (scale / -self.kernel_scale).repeat_interleave(f)[:, None]  # exp(-s|q-p|/delta)
         e = w_obj.mul_(w_kp).mul_(dist.mul_(rate).exp_()).reshape(n, f, -1)  # (N, F, M)
         occlusion = self.cfg.occlusion if obstacles is not None and obstacles.shape[1] else "off"
@@ -385,21 +539,22 @@ class ContactExplorer(Bonus):
             e = self._mask_occluded(
                 e,
                 kp,
-                self.points0[None] * sc,
+                sp.points0[None] * sc,
                 obstacles,
-                groups=self._region_corners0 * sc[..., None],
+                groups=sp._region_corners0 * sc[..., None],
+                group_of=sp.regions,
             )
         # g(C[s, f, xi(m)]) is constant over a region: sum the energy per region first.
-        per_region = (e.reshape(n * f, -1) @ self._region_onehot).reshape(n, f, -1)  # (N,F,K)
+        per_region = (e.reshape(n * f, -1) @ sp._region_onehot).reshape(n, f, -1)  # (N,F,K)
         if occlusion == "region":
-            per_region = self._mask_occluded(per_region, kp, self._centers0 * sc, obstacles)
+            per_region = self._mask_occluded(per_region, kp, sp._centers0 * sc, obstacles)
         return per_region
 
     @property
     def kernel_scale(self) -> float:
         return self.cfg.kernel_scale or self.ctx.kernel_scale
 
-    def _mask_occluded(self, w, kp, ends, obstacles, groups=None) -> torch.Tensor:
+    def _mask_occluded(self, w, kp, ends, obstacles, groups=None, group_of=None) -> torch.Tensor:
         """w (N, F, Q) with the terms whose segment keypoint[n, f] -> ends[n, q] crosses an
         obstacle box set to zero.
 
@@ -411,7 +566,8 @@ class ContactExplorer(Bonus):
         corners lie beyond one face plane of the box (plane included): no segment between them
         enters the box, so this changes nothing. On retrieval that leaves about one (term, box)
         pair in ten: a hand above the object is outside every wall's inner plane, and of the
-        floor only the regions on the object's bottom face remain.
+        floor only the regions on the object's bottom face remain. `group_of` (Q,): the group
+        of each end (default: the surface regions).
         """
         if groups is None:  # region mode
             live = w > self.cfg.occlusion_skip * w.sum(-1, keepdim=True)
@@ -430,7 +586,7 @@ class ContactExplorer(Bonus):
             group_pts = ends[:, :, None]
         else:
             k = groups.shape[1]
-            group_of = self.regions
+            group_of = self.regions if group_of is None else group_of
             group_pts = groups.expand(n, -1, -1, -1)
         bit = torch.tensor([1, 4, 16], dtype=torch.uint8)
 
@@ -470,10 +626,27 @@ class ContactExplorer(Bonus):
         w.view(-1)[((ni * f + fi) * q + qi)[blocked]] = 0.0
         return w
 
+    def local_frames(self, explore: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """`to_object_frame`, or with several target parts the same in every part's frame:
+        keypoints, keypoint_normals (N, parts, L, 3) and obstacles (N, parts, B, 15)."""
+        if self.num_parts == 1:
+            return self.to_object_frame(explore)
+        rot, pose = explore["part_rot"], explore["part_pose"]
+        frames = [
+            self.to_object_frame(explore, rot[:, p], pose[:, p, :3]) for p in range(self.num_parts)
+        ]
+        return {k: torch.stack([fr[k] for fr in frames], 1) for k in frames[0]}
+
     @staticmethod
-    def to_object_frame(explore: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Keypoints, their normals and the obstacle boxes in each copy's object frame."""
-        rot, pos = explore["object_rot"], explore["object_pose"][:, :3]
+    def to_object_frame(
+        explore: Mapping[str, torch.Tensor],
+        rot: torch.Tensor | None = None,
+        pos: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Keypoints, their normals and the obstacle boxes in each copy's object frame (or in
+        the frame of rot (N, 3, 3), columns its axes, at pos (N, 3): a target part's)."""
+        if rot is None:
+            rot, pos = explore["object_rot"], explore["object_pose"][:, :3]
         rt = rot.transpose(1, 2)
         kp = torch.bmm(explore["keypoints"] - pos[:, None], rot)  # R^T (p - t), row form
         kpn = torch.bmm(explore["keypoint_normals"], rot)
@@ -532,8 +705,7 @@ class ContactExplorer(Bonus):
                 score_e = phi_l * self._kp_share
                 phi = self._finger_sums(score_e) * f  # (N, F) a finger's keypoint mean
             else:
-                kp = local["keypoints"].gather(1, l_f[..., None].expand(n, f, 3))
-                kpn = local["keypoint_normals"].gather(1, l_f[..., None].expand(n, f, 3))
+                kp, kpn = _pick(local["keypoints"], l_f), _pick(local["keypoint_normals"], l_f)
                 phi = self.energy(s, kp, kpn, scale, local.get("obstacles"))
                 score_e = phi / f
             r_e = self._shaped("best_energy", score_e, rows, s)
@@ -552,13 +724,18 @@ class ContactExplorer(Bonus):
         if self.hash is None:
             s = torch.zeros(explore["object_pose"].shape[0], dtype=torch.long)
         else:
-            state = self.object_state(
-                explore["object_pose"], explore["goal_pose"], explore.get("object_rot")
-            )
+            if self.num_parts == 1:
+                state = self.object_state(
+                    explore["object_pose"], explore["goal_pose"], explore.get("object_rot")
+                )
+            else:
+                state = self.object_state(
+                    explore["part_pose"], explore["part_goal"], explore.get("part_rot")
+                )
             s = self.hash.hash(state)
             if update_counts:
                 self.hash.observe(state)
-        local = self.to_object_frame(explore)
+        local = self.local_frames(explore)
         scale = explore["object_scale"]
         contact, k_f, l_f = self.contact_query(
             explore["keypoint_distance"], explore["keypoint_force"], local["keypoints"], scale
@@ -607,12 +784,11 @@ class ContactExplorer(Bonus):
             if self.per_keypoint:
                 kp, kpn = local["keypoints"], local["keypoint_normals"]
             else:
-                kp = local["keypoints"].gather(1, l_f[..., None].expand(-1, f, 3))
-                kpn = local["keypoint_normals"].gather(1, l_f[..., None].expand(-1, f, 3))
+                kp, kpn = _pick(local["keypoints"], l_f), _pick(local["keypoint_normals"], l_f)
             boxes = local.get("obstacles")
             # In chunks of about one step's rows: the (rows*F, M) intermediates then stay in
             # the cache (one (T*N*F, M) pass is slower than T passes over a step's rows).
-            chunk = max(1, self.energy_chunk // kp.shape[1])
+            chunk = max(1, self.energy_chunk // kp.shape[1:-1].numel())  # rows per copy
             per_region = torch.cat(
                 [
                     self.region_energy(

@@ -39,7 +39,7 @@ from pipeline.teacher.checkpoint import (
     save_checkpoint,
     state_tensors,
 )
-from pipeline.teacher.explorer import EXPLORE_KEYS, Bonus, ContactExplorerConfig
+from pipeline.teacher.explorer import Bonus, ContactExplorerConfig, explore_rows
 from pipeline.teacher.ppo import PPO, PPOConfig
 
 RECENT = 200  # finished training episodes behind `train_success` and `episode_return`
@@ -389,7 +389,7 @@ class TeacherRun:
         names = list(FINGERS) if n_f == len(FINGERS) else None
         return plot_coverage(
             counts,
-            self.sim.surface_points,
+            self.sim.surface_layout,  # every target part's points, placed as built
             self.sim.surface_regions,
             records,
             self.dir / "coverage.png",
@@ -416,7 +416,7 @@ class TeacherRun:
                 reward = reward + gamma * value * (res.truncated & ~res.terminated)
             ppo.buffer.add(obs, action, logp, value, reward, done, mu, log_std)
             ppo.episodes_ended(done)
-            explores.append({k: res.explore[k] for k in EXPLORE_KEYS})
+            explores.append(explore_rows(res.explore))
             tally["ep_return"] += res.reward
             if done.any():
                 tally["recent"].extend(

@@ -1,6 +1,7 @@
 """Two robots: the scene, the 44-d action, both hands in ContactExplorer's inputs, the bimanual
 reward, and Board Lifting shown solvable by a scripted squeeze-and-lift."""
 
+import dataclasses
 import json
 import time
 
@@ -10,6 +11,7 @@ import pytest
 import torch
 
 from pipeline.sim.batch import BatchedSim
+from pipeline.sim.objects import shape_area
 from pipeline.sim.scripted import LiftLid, SqueezeAndLift
 from pipeline.sim.tasks import make_task
 from pipeline.sim.tasks.bimanual import (
@@ -386,6 +388,73 @@ def test_the_opening_gate_and_each_hands_reach(box):
     yaw = torch.atan2(r["base_axes"][:, 0, 1], r["base_axes"][:, 0, 0]).abs()
     assert float(yaw.max()) > 0.06  # wider than the default noise
     assert float(wide.base_tilt(r).max()) < 0.01
+
+
+def test_the_opening_tasks_object_is_the_lid_and_the_base(opening):
+    """ContactExplorer's target parts: the lid's surface points and regions, then the base's
+    (at the lid's density), each in its own frame. A keypoint's explore distance is its
+    nearest over both parts' surfaces (the reward's reach stays the lid's), its nearest point
+    indexes the concatenated surface, and the base's goal is its start pose."""
+    task = opening
+    sim = BatchedSim(task, num_envs=2, seed=0, threads=1)
+    start = sim.reset().explore
+    lid, base = task.part_surfaces
+    assert sim.num_parts == 2 and sim.surface_part.bincount().tolist() == [1024, base.num_points]
+    parts = zip((lid, base), task.object_parts, strict=True)
+    density = [s.num_points / shape_area(p.shape) for s, p in parts]
+    assert density[1] == pytest.approx(density[0], rel=0.01)
+    k_lid = lid.num_regions
+    assert sim.surface_regions[:1024].max() == k_lid - 1
+    assert sim.surface_regions[1024:].min() == k_lid
+    assert sim.surface_regions.max() == k_lid + base.num_regions - 1
+    # The parts' goals: the lid's the task's goal, the base's where it was put at the reset.
+    assert torch.equal(start["part_goal"][:, 0], start["goal_pose"])
+    assert torch.allclose(start["part_goal"][:, 1], start["part_pose"][:, 1], atol=1e-6)
+    assert torch.equal(start["part_pose"][:, 0], start["object_pose"])
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        ex = sim.step(torch.rand(2, 44, generator=gen) * 2 - 1).explore
+    world = ex["surface_points"]  # (N, M, 3): both parts moved by their poses
+    d = torch.cdist(ex["keypoints"], world)  # (N, L, M)
+    to_lid, to_base = d[..., :1024].amin(-1), d[..., 1024:].amin(-1)
+    assert torch.allclose(ex["keypoint_distance"], torch.minimum(to_lid, to_base), atol=1e-5)
+    assert torch.equal(ex["keypoint_nearest"], d.argmin(-1))
+    assert torch.allclose(sim._obs["kp_dist"], to_lid, atol=1e-5)  # the reward's reach
+    assert (to_base < to_lid).any()  # the left hand starts above the base
+    assert ex["part_pose"].shape == (2, 2, 7) and ex["part_rot"].shape == (2, 2, 3, 3)
+    # The copies' first episode ends after 3 steps: the rows of the reset copies alone are
+    # recomputed, as a full recompute gives.
+    short = type(task)(dataclasses.replace(task.cfg, episode_steps=3))
+    sim = BatchedSim(short, num_envs=3, seed=0, threads=1)
+    sim.reset()
+    sim.steps[1] = 1
+    for _ in range(2):
+        res = sim.step(torch.rand(3, 44, generator=gen) * 2 - 1)
+    assert res.truncated.tolist() == [False, True, False]
+    partial = {k: sim._obs[k].clone() for k in ("obj_dist", "obj_nearest", "part_rot")}
+    sim._observe()
+    for k, v in partial.items():
+        assert torch.allclose(v, sim._obs[k], atol=1e-6), k
+
+
+def test_the_left_hands_press_on_the_base_is_a_keypoint_force(box):
+    """The keypoint forces are with the whole object: the scripted lift's left hand, holding
+    the base's ledge and touching nothing else of the object, presses with keypoint force."""
+    sim = BatchedSim(box, num_envs=1, seed=0, threads=1)
+    sim.reset()
+    policy = LiftLid(sim)
+    left = ~box._right_kp
+    m, d = sim.models[0], sim.datas[0]
+    hand = set(box.kp_bodies[left.numpy()].tolist())  # the left hand's keypoint bodies
+    base, lid = int(box.part_body_ids[1]), box.target_body
+    pressed = False
+    for _ in range(30):
+        ex = sim.step(policy()).explore
+        pairs = [(int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])) for c in d.contact]
+        touched = {b for pair in pairs if hand & set(pair) for b in pair} - hand
+        if base in touched and lid not in touched:
+            pressed |= bool((ex["keypoint_force"][0, left] > 1.0).any())
+    assert pressed
 
 
 # ----- the waffle iron -------------------------------------------------------------------------

@@ -17,7 +17,8 @@ def test_task_steps_with_random_actions_and_keeps_declared_shapes(name):
     task = sim.task
     res = sim.reset()
     gen = torch.Generator().manual_seed(0)
-    n, L, M = 2, task.num_keypoints, task.cfg.surface_points
+    n, L, M = 2, task.num_keypoints, len(sim.surface_points)  # every target part's points
+    assert sim.num_parts > 1 or task.cfg.surface_points == M
     for _ in range(200):
         res = sim.step(torch.rand(n, task.action_dim, generator=gen) * 2 - 1)
         assert res.privileged.shape == (n, task.privileged_dim)
@@ -62,15 +63,15 @@ def test_explore_group_keeps_its_own_step_values():
     kept = sim.step(torch.zeros(2, 2)).explore  # nothing read yet: lazy entries pending
     pose = kept["object_pose"].clone()
     # What the runner keeps for the rollout's bonus: none of it may alias a reused buffer.
-    from pipeline.teacher.explorer import EXPLORE_KEYS
+    from pipeline.teacher.explorer import explore_rows
 
-    copies = {k: kept[k].clone() for k in EXPLORE_KEYS}
+    copies = {k: v.clone() for k, v in explore_rows(kept).items()}
     for d in sim.datas:  # move the boxes before the next steps
         d.qpos[sim.task.target_qpos] += 1.0
     for _ in range(3):
         sim.step(torch.zeros(2, 2))
     assert not torch.allclose(sim.explore["object_pose"], pose)
-    for k in EXPLORE_KEYS:
+    for k in copies:
         assert torch.equal(kept[k], copies[k]), k
     expected = torch.einsum("nij,mj->nmi", quat_to_mat(pose[:, 3:]), sim.surface_points)
     assert torch.allclose(kept["surface_points"], expected + pose[:, None, :3], atol=1e-5)

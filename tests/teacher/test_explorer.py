@@ -1,5 +1,6 @@
 """ContactExplorer's equations on hand-made inputs, and the learned state hash."""
 
+import dataclasses
 import math
 
 import pytest
@@ -492,3 +493,192 @@ def test_point_occlusion_skips_only_terms_below_the_floor_and_stays_within_its_b
     assert torch.equal(got[~small], want[~small])  # tested: as the every-term test
     assert (want[small] == 0).any()  # some of the untested were in fact blocked
     assert ((got - want).sum(-1).abs() <= w.shape[-1] * floor).all()
+
+
+# ----- several target parts (the opening tasks' lid and base) ----------------------------------
+# A second part: four points on its own z = 0 plane (normals +z), regions 2 and 3 of the
+# object's, standing 1 m along x from the first and turned a quarter turn about z.
+BASE_POINTS = torch.tensor([[0.0, 0, 0], [0.01, 0, 0], [0.0, 0.2, 0], [0.0, 0.21, 0]])
+BASE_POSE = torch.tensor([1.0, 0.0, 0.0, math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])
+BASE_ROT = quat_to_mat(BASE_POSE[3:])
+BASE_WORLD = BASE_POINTS @ BASE_ROT.T + BASE_POSE[:3]
+
+
+def two_part_context(n: int = 2) -> ExploreContext:
+    return ExploreContext(
+        num_envs=n,
+        keypoint_finger=torch.tensor([0, 0, 1, 1]),
+        surface_points=torch.cat([POINTS, BASE_POINTS]),
+        surface_normals=torch.cat([NORMALS, NORMALS]),
+        surface_regions=torch.tensor([0, 0, 1, 1, 2, 2, 3, 3]),
+        num_regions=4,
+        contact_distance=0.005,
+        contact_force=0.01,
+        privileged_dim=4,
+        action_dim=2,
+        kernel_scale=0.03,
+        surface_part=torch.tensor([0, 0, 0, 0, 1, 1, 1, 1]),
+    )
+
+
+def two_part_explore(kp, force, obstacles=None, base_shift=0.0) -> dict:
+    """An explore group for keypoints kp (N, 4, 3): the first part at the origin, the second
+    at BASE_POSE (moved `base_shift` along y); distances the nearest over both parts."""
+    n = kp.shape[0]
+    base = BASE_POSE.clone()
+    base[1] += base_shift
+    world = torch.cat([POINTS, BASE_POINTS @ BASE_ROT.T + base[:3]])
+    ex = explore(kp, force, obstacles=obstacles)
+    ex["keypoint_distance"] = torch.cdist(kp, world[None].expand(n, -1, -1)).amin(-1)
+    ex["part_pose"] = torch.stack([ex["object_pose"], base.expand(n, 7)], 1)
+    ex["part_rot"] = torch.stack([ex["object_rot"], BASE_ROT.expand(n, 3, 3)], 1)
+    start = BASE_POSE.expand(n, 7)  # the second part's goal: where it started
+    ex["part_goal"] = torch.stack([ex["goal_pose"], start], 1)
+    return ex
+
+
+def test_a_contact_on_a_second_part_counts_in_its_regions():
+    ce = ContactExplorer(
+        two_part_context(), ContactExplorerConfig(use_energy=False, state_conditioned=False)
+    )
+    kp = FAR.expand(2, 4, 3).clone()
+    force = torch.zeros(2, 4)
+    kp[:, 0] = BASE_WORLD[2] + torch.tensor([0.0, 0, 0.002])  # finger 0 on the base's region 3
+    kp[:, 2] = POINTS[0] + torch.tensor([0.0, 0, 0.002])  # finger 1 on the lid's region 0
+    force[:, [0, 2]] = 1.0
+    ex = two_part_explore(kp, force)
+    local = ce.local_frames(ex)
+    assert local["keypoints"].shape == (2, 2, 4, 3)  # (N, parts, L, 3)
+    # In the second part's frame the keypoint sits on its point 2.
+    assert torch.allclose(local["keypoints"][0, 1, 0], BASE_POINTS[2] + torch.tensor([0, 0, 0.002]))
+    contact, k_f, _ = ce.contact_query(
+        ex["keypoint_distance"], ex["keypoint_force"], local["keypoints"], ex["object_scale"]
+    )
+    assert contact.all() and k_f[:, 0].tolist() == [3, 3] and k_f[:, 1].tolist() == [0, 0]
+    reward, _ = ce.compute(ex, DONE)
+    assert (reward > 0).all()
+    assert ce.counts[0, 0].tolist() == [0.0, 0.0, 0.0, 2.0]  # both copies, the base's region
+    assert ce.counts[0, 1].tolist() == [2.0, 0.0, 0.0, 0.0]
+
+
+def test_energy_near_a_second_part_is_that_parts_and_equals_the_part_alone():
+    """A keypoint 3 cm above the base: the energy lies in the base's regions (the lid, a
+    metre away, adds nothing), and each part's terms are those of an explorer of that part
+    alone, given the keypoints in its frame; a plate over the base blocks them."""
+    cfg = ContactExplorerConfig(occlusion="off")
+    ce = ContactExplorer(two_part_context(1), cfg)
+    kp = FAR.expand(1, 4, 3).clone()
+    kp[0, 0] = BASE_WORLD[0] + torch.tensor([0.005, 0.0, 0.03])
+    kp[0, 2] = POINTS[2] + torch.tensor([0.0, 0.0, 0.05])
+    ex = two_part_explore(kp, torch.zeros(1, 4))
+    local = ce.local_frames(ex)
+    l_f = torch.tensor([[0, 2]])
+    pick = l_f[:, None, :, None].expand(1, 2, 2, 3)
+    kp_f = local["keypoints"].gather(2, pick)
+    kpn_f = local["keypoint_normals"].gather(2, pick)
+    per_region = ce.region_energy(kp_f, kpn_f, ex["object_scale"], None)  # (1, F, 4)
+    assert per_region[0, 0, 2:].sum() > 0.1 and per_region[0, 0, :2].sum() < 1e-9
+    assert per_region[0, 1, :2].sum() > 0.1 and per_region[0, 1, 2:].sum() < 1e-9
+    lid = ContactExplorer(context(1), cfg)
+    base_ctx = dataclasses.replace(context(1), surface_points=BASE_POINTS)
+    base = ContactExplorer(base_ctx, cfg)
+    s = ex["object_scale"]
+    assert torch.equal(per_region[..., :2], lid.region_energy(kp_f[:, 0], kpn_f[:, 0], s, None))
+    assert torch.equal(per_region[..., 2:], base.region_energy(kp_f[:, 1], kpn_f[:, 1], s, None))
+    # The formula in the base's frame (w_kp = 1, g(0) = 1).
+    q = local["keypoints"][0, 1, 0]
+    want = sum(
+        max(0.0, float(q[2] / (q - p).norm())) * math.exp(-float((q - p).norm()) / 0.03)
+        for p in BASE_POINTS
+    )
+    assert float(per_region[0, 0, 2:].sum()) == pytest.approx(want, rel=1e-4)
+    r, terms = ContactExplorer(two_part_context(1), cfg).compute(ex, DONE[:1])
+    assert terms["energy_score"][0] > 0.05 and r[0] > 0
+    # A thin plate (world frame) between the keypoint and the base blocks the base's terms.
+    centre = BASE_WORLD[0] + torch.tensor([0.0, 0.0, 0.015])
+    plate = torch.cat([centre, torch.tensor([0.5, 0.5, 0.002]), torch.eye(3).flatten()])
+    occluded = ContactExplorer(two_part_context(1), ContactExplorerConfig(occlusion="region"))
+    ex_b = two_part_explore(kp, torch.zeros(1, 4), obstacles=plate.expand(1, 1, 15))
+    local_b = occluded.local_frames(ex_b)
+    assert local_b["obstacles"].shape == (1, 2, 1, 15)
+    blocked = occluded.region_energy(
+        local_b["keypoints"].gather(2, pick),
+        local_b["keypoint_normals"].gather(2, pick),
+        s,
+        local_b["obstacles"],
+    )
+    assert blocked[0, 0, 2:].sum() == 0.0 and blocked[0, 1, :2].sum() > 0.1
+
+
+def test_the_state_hash_sees_every_parts_pose_and_goal():
+    ce = ContactExplorer(two_part_context(1), ContactExplorerConfig(state_points=3))
+    kp, force = FAR.expand(1, 4, 3).clone(), torch.zeros(1, 4)
+    still, moved = two_part_explore(kp, force), two_part_explore(kp, force, base_shift=0.1)
+
+    def state(ex):
+        return ce.object_state(ex["part_pose"], ex["part_goal"], ex["part_rot"]).reshape(2, 6, 3)
+
+    a, b = state(still), state(moved)
+    assert ce.hash.encoder[0].in_features == 2 * 3 * 6  # 3 points of each part, two clouds
+    assert torch.equal(a[0, :3], b[0, :3])  # the lid's current points did not move
+    assert torch.allclose(b[0, 3:] - a[0, 3:], torch.tensor([0.0, 0.1, 0.0]), atol=1e-6)
+    assert torch.equal(a[1], b[1])  # the goal cloud: the base's start pose, unchanged
+    assert torch.allclose(a[0], a[1], atol=1e-6)  # at the start the base is at its goal
+
+
+def test_a_single_part_context_is_the_same_with_or_without_part_labels():
+    """A context labelling every point part 0 is the one-part explorer, to the bit (the
+    one-part code path; the reference trajectories pin it against the stored outputs)."""
+    steps, dones = _random_steps(t_len=5)
+    outs = []
+    for part in (None, torch.zeros(4, dtype=torch.long)):
+        torch.manual_seed(0)
+        ce = ContactExplorer(dataclasses.replace(context(), surface_part=part), seed=0)
+        assert ce.num_parts == 1
+        outs.append((ce.compute_rollout(steps, dones), ce.counts.clone(), ce.state_dict()))
+    (r0, t0), c0, sd0 = outs[0]
+    (r1, t1), c1, sd1 = outs[1]
+    assert torch.equal(r0, r1) and torch.equal(c0, c1)
+    assert all(torch.equal(t0[k], t1[k]) for k in t0)
+    assert sd0.keys() == sd1.keys() and all(torch.equal(sd0[k], sd1[k]) for k in sd0)
+
+
+def _two_part_random_steps(t_len: int = 6, n: int = 2, seed: int = 0):
+    """`_random_steps` over both parts: keypoints near either part's points."""
+    gen = torch.Generator().manual_seed(seed)
+    world = torch.cat([POINTS, BASE_WORLD])
+    box = torch.cat(
+        [BASE_WORLD[0] + torch.tensor([0.0, 0.0, 0.03]), torch.tensor([0.02, 0.05, 0.01])]
+    )
+    boxes = torch.cat([box, torch.eye(3).reshape(9)]).expand(n, 1, 15)
+    steps = []
+    for _ in range(t_len):
+        anchor = world[torch.randint(0, 8, (n, 4), generator=gen)]
+        lift = torch.rand(n, 4, 1, generator=gen) * torch.tensor([0.0, 0.0, 0.08])
+        kp = anchor + lift + 0.002 * torch.randn(n, 4, 3, generator=gen)
+        force = (torch.rand(n, 4, generator=gen) > 0.4).float()
+        ex = two_part_explore(kp, force, obstacles=boxes)
+        ex["part_goal"][:, 0, 0] = torch.rand(n, generator=gen)
+        steps.append(ex)
+    return steps, torch.rand(t_len, n, generator=gen) > 0.7
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [{}, {"max_scope": "cluster_keypoint"}, {"occlusion": "point"}, {"use_energy": False}],
+)
+def test_a_batched_two_part_rollout_equals_the_steps_one_by_one(cfg):
+    steps, dones = _two_part_random_steps()
+    one_by_one = ContactExplorer(two_part_context(), ContactExplorerConfig(**cfg))
+    batched = ContactExplorer(two_part_context(), ContactExplorerConfig(**cfg))
+    batched.energy_chunk = 5
+    for ce in (one_by_one, batched):
+        gx = ce.state_local.shape[0] * 3  # the goal cloud's first x: the lid's goal
+        ce.hash.hash = lambda states, gx=gx: (states[:, gx] * 4).long().clamp(0, 3)
+    want = [one_by_one.compute(ex, dones[t]) for t, ex in enumerate(steps)]
+    reward, terms = batched.compute_rollout(steps, dones)
+    assert torch.allclose(reward, torch.stack([r for r, _ in want]), rtol=1e-5, atol=1e-6)
+    for k, v in terms.items():
+        assert torch.allclose(v, torch.stack([tm[k] for _, tm in want]), rtol=1e-5, atol=1e-6)
+    assert torch.equal(batched.counts, one_by_one.counts)
+    assert batched.counts[..., 2:].sum() > 0 and batched.counts[..., :2].sum() > 0  # both parts

@@ -25,7 +25,7 @@ import mujoco
 import numpy as np
 import torch
 
-from pipeline.sim.objects import ObjectShape, SurfaceModel, build_surface
+from pipeline.sim.objects import CompositeShape, ObjectShape, SurfaceModel, build_surface
 from pipeline.sim.robot import INTEGRATORS
 
 # Contacts each keypoint-carrying link reports per step: its strongest ones (a fingertip on a
@@ -187,6 +187,24 @@ class ReadLayout:
         return buf, block
 
 
+@dataclass(frozen=True)
+class TargetPart:
+    """One rigid body of the task's object as ContactExplorer sees it: surface points and
+    regions in the body's own frame, its pose read every step, contacts with it counted.
+
+    Every task's first part is the body named `target` (the object the reward moves); an
+    articulated object (the opening tasks' base and lid) lists its other bodies after it.
+    """
+
+    body: str  # MuJoCo body name
+    shape: ObjectShape | CompositeShape  # in the body's frame
+    # Prefix of the part's pose sensors `<reads>_pos`, `_quat` and `_axes` (`sensor_groups`;
+    # the target's are "obj").
+    reads: str
+    num_points: int | None = None  # its M; None: the task's `surface_points`
+    num_regions: int | None = None  # its K; None: the task's `surface_regions`
+
+
 def quat_to_mat(q: torch.Tensor) -> torch.Tensor:
     """(..., 4) wxyz unit quaternions -> (..., 3, 3) rotation matrices."""
     w, x, y, z = q.unbind(-1)
@@ -239,12 +257,34 @@ class Task(ABC):
         self.model = spec.compile()
         self._resolve(self.model)
         self._resolve_contact_sensors(self.model)
-        self.surface: SurfaceModel = build_surface(
-            self.target_shape,
-            num_points=self.cfg.surface_points,
-            num_regions=self.cfg.surface_regions,
-            normal_weight=self.cfg.region_normal_weight,
+        # One surface per target part, each in its body's frame; `surface` is the target's.
+        cfg = self.cfg
+        self.part_surfaces: tuple[SurfaceModel, ...] = tuple(
+            build_surface(
+                p.shape,
+                num_points=cfg.surface_points if p.num_points is None else p.num_points,
+                num_regions=cfg.surface_regions if p.num_regions is None else p.num_regions,
+                normal_weight=cfg.region_normal_weight,
+            )
+            for p in self.object_parts
         )
+        self.surface: SurfaceModel = self.part_surfaces[0]
+
+    def target_parts(self) -> tuple[TargetPart, ...]:
+        """The object's rigid bodies, the target first (called after `build_spec`): by default
+        the target alone. Domain randomisation scales the target's geoms only, so a task with
+        several parts keeps `dr.size_scale` at 1 (checked)."""
+        return (TargetPart("target", self.target_shape, "obj"),)
+
+    def part_goals(self, data: mujoco.MjData, goal: np.ndarray) -> np.ndarray:
+        """(P, 7) each part's goal pose (position, wxyz) for ContactExplorer's state hash, read
+        after `reset_copy` (which leaves `data` forward-computed): the target's is the task's
+        goal, another part's its pose at the reset (the opening tasks' base is to stay put)."""
+        out = np.empty((len(self.object_parts), 7))
+        out[0] = goal
+        for p, b in enumerate(self.part_body_ids[1:], start=1):
+            out[p, :3], out[p, 3:] = data.xpos[b], data.xquat[b]
+        return out
 
     # ----- scene (once) -------------------------------------------------------------------
     @abstractmethod
@@ -348,8 +388,32 @@ class Task(ABC):
             raise ValueError(f"{self.name}: moving obstacles {moving} must be obstacle geoms")
         self.moving_obstacle_index = np.array([names.index(g) for g in moving], dtype=np.int64)
         self._resolve_sensors(model)
+        self._resolve_parts(model)
         self.num_sensordata = model.nsensordata
         self._contact_plan = self._plan_contact_sensors(model)
+
+    def _resolve_parts(self, model: mujoco.MjModel) -> None:
+        """The target parts, their body ids and a check of their pose sensors."""
+        self.object_parts = self.target_parts()
+        first = self.object_parts[0]
+        if first.body != "target" or first.reads != "obj":
+            raise ValueError(f"{self.name}: the first target part must be the body 'target'")
+        ids = []
+        for p in self.object_parts:
+            b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, p.body)
+            missing = [
+                k for k in ("pos", "quat", "axes") if f"{p.reads}_{k}" not in self.sensor_index
+            ]
+            if b < 0 or missing:
+                raise ValueError(
+                    f"{self.name}: target part {p.body!r} needs a body and pose sensors"
+                )
+            ids.append(b)
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"{self.name}: target parts must be distinct bodies")
+        if len(ids) > 1 and (self.cfg.dr.size_scale.low, self.cfg.dr.size_scale.high) != (1, 1):
+            raise ValueError(f"{self.name}: several target parts need dr.size_scale fixed at 1")
+        self.part_body_ids = np.array(ids, dtype=np.int64)
 
     @abstractmethod
     def keypoint_site_names(self) -> list[str]:
@@ -438,7 +502,8 @@ class Task(ABC):
         (`contact_reads`). Three kinds, all against the body named `target` unless noted:
         - `contact_kp/<j>`: each keypoint-carrying body; the force (contact frame) of its
           `CONTACT_SLOTS` strongest contacts, plus their positions when the body carries several
-          keypoints (the force goes to the keypoint nearest to each contact point);
+          keypoints (the force goes to the keypoint nearest to each contact point); the same
+          against each other target part p as `contact_kp_part<p>/<j>`;
         - `contact_group/<k>/<j>`: each geom of contact group k; whether it touches the target;
         - `contact_tactile/<l>/<j>`: each body of tactile link l; whether it touches anything.
         """
@@ -484,6 +549,14 @@ class Task(ABC):
                     _CON_FOUND,
                     link=li,
                 )
+        # The object's other parts (`target_parts`): each keypoint body's force sensor against
+        # each of them too, after all the others (a one-part task's sensors stay as they were);
+        # `kp_force` sums a keypoint's forces over the parts.
+        for p, part in enumerate(self.object_parts[1:], start=1):
+            for j, b in enumerate(sorted(self._body_kps)):
+                data = _CON_FORCE | (_CON_POS if len(self._body_kps[b]) > 1 else 0)
+                name = model.body(b).name
+                add(f"contact_kp_part{p}/{j}", "BODY", name, part.body, data, CONTACT_SLOTS, body=b)
         for s in plan:
             if not s["objname"]:
                 raise ValueError(f"{self.name}: contact sensor {s['name']} needs a named body/geom")
@@ -544,6 +617,9 @@ class Task(ABC):
 
     def contact_reads(self, buf: dict, rows: np.ndarray | None = None) -> None:
         """Fill `kp_force` (N, L), `target_contact` (N, G) and `tactile` from the sensor rows.
+
+        `kp_force` is a keypoint's contact force with the object (summed over its target
+        parts); `target_contact` the groups' contacts with the body `target` alone.
 
         Batched numpy over the copies in `rows` (all by default), from their sensordata rows.
         """

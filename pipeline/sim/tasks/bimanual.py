@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from pipeline.sim.ik import ArmHandActionConfig, ArmHandController, DiffIK, IKConfig
-from pipeline.sim.objects import CompositeShape, ObjectShape, ShapePart
+from pipeline.sim.objects import CompositeShape, ObjectShape, ShapePart, shape_area
 from pipeline.sim.robot import (
     ROBOT_BIT,
     SCENE_BIT,
@@ -52,6 +52,7 @@ from pipeline.sim.tasks.base import (
     DomainRandomization,
     Range,
     RewardState,
+    TargetPart,
     Task,
     TaskConfig,
     quat_to_mat,
@@ -468,22 +469,34 @@ class BoxOpeningConfig(BimanualConfig):
     episode_steps: int = 120
     w_target: float = 100.0  # the appendix's (w_t, w_s) for object opening
     w_success: float = 200.0
+    # The base's surface points and regions per square metre (ContactExplorer's second target
+    # part, `target_parts`) relative to the lid's: at 1 a touch on the base lies within
+    # `contact_distance` of a sampled point as often as one on the lid; less costs less energy
+    # work (its (rows, M) products grow with the points).
+    base_surface_density: float = 1.0
     # The lid is articulated: its size stays as built (the hinge does not scale with it).
     dr: DomainRandomization = field(
         default_factory=lambda: DomainRandomization(size_scale=Range(1.0, 1.0))
     )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 0.0 < self.base_surface_density < float("inf"):
+            raise ValueError(f"base_surface_density must be > 0, got {self.base_surface_density}")
 
 
 class BoxOpening(BimanualTask):
     """Open a box's hinged lid a quarter turn while the base stays on the table, upright.
 
     The paper's Bimanual Object Opening (its ARCTIC box; a primitive box here). The lid is the
-    task's target (ContactExplorer's surface, counters and object state; the teacher's
-    `target_pose`), a free body held to the base on its hinge axis by two MuJoCo `connect`
-    constraints, so the target is a free body in every stage (the deploy rig and replay read
-    its 7 qpos as for the other tasks). The base is a second free body (`box_base`). The right
-    hand's reach term is measured to the lid, the left's to the base (the appendix: each hand
-    against its part); ContactExplorer counts contacts on the lid only.
+    task's target (the teacher's `target_pose`, the reward's object), a free body held to the
+    base on its hinge axis by two MuJoCo `connect` constraints, so the target is a free body in
+    every stage (the deploy rig and replay read its 7 qpos as for the other tasks). The base is
+    a second free body (`box_base`). Both are ContactExplorer's target parts (`target_parts`:
+    the lid's surface points and regions, then the base's; contacts, energy and the object
+    state cover both; the base's goal in the state hash is its start pose). The right hand's
+    reach term is measured to the lid, the left's to the base (the appendix: each hand against
+    its part).
 
     phi = theta / theta* (theta the lid's angle about the hinge, from the two bodies'
     orientations); goal indicator |theta - theta*| < 0.10 under the gate; the gate (the
@@ -530,6 +543,26 @@ class BoxOpening(BimanualTask):
     def base_parts(self) -> tuple[ShapePart, ...]:
         """The base's primitives in its frame (the first: the box whose bottom is on the table)."""
         return (ShapePart(ObjectShape("box", self.cfg.base_size)),)
+
+    def base_shape(self) -> ObjectShape | CompositeShape:
+        """The base in its own frame: its one primitive, or their composite."""
+        parts = self.base_parts()
+        if len(parts) == 1 and parts[0] == ShapePart(parts[0].shape):
+            return parts[0].shape
+        return CompositeShape(self.base_body, parts)
+
+    def target_parts(self) -> tuple[TargetPart, ...]:
+        """The lid (the target), then the base, its points and regions per square metre the
+        lid's times `base_surface_density`."""
+        cfg = self.cfg
+        lid, base = self.target_shape, self.base_shape()
+        ratio = cfg.base_surface_density * shape_area(base) / shape_area(lid)
+        points = max(1, round(cfg.surface_points * ratio))
+        regions = min(points, max(1, round(cfg.surface_regions * ratio)))
+        return (
+            TargetPart("target", lid, "obj"),
+            TargetPart(self.base_body, base, "base", points, regions),
+        )
 
     def stop_xs(self) -> tuple[float, ...]:
         """The lid stops' x in the base frame (along the hinge)."""
@@ -797,7 +830,8 @@ class WaffleOpening(BoxOpening):
     theta / 1.57, success |theta - 1.57| < 0.10 held 17 steps, the gate (the base on the table
     and within 0.20 rad of its start orientation), w_r 5, w_t 100, w_s 200, 120 steps, the
     right hand's reach measured to the lid and the left's to the base (its plate, handle and
-    foot); ContactExplorer counts contacts on the lid only.
+    foot); ContactExplorer's target parts are the lid (with its handle) and the base (plate,
+    handle and foot).
 
     Sizes (x along the hinge, as the box's): the base plate 26 x 22 x 7 cm on the table (top
     at 0.10 m, 0.40 m in front of the robots, 5 cm nearer than the box), 1.0 kg with a handle
