@@ -373,20 +373,29 @@ def test_hash_length_is_the_tasks_unless_the_config_sets_it():
 def _random_steps(t_len: int = 7, n: int = 2, seed: int = 0):
     """A rollout of hand-made explore groups: keypoints near or on the surface (some pressing),
     a box between some keypoints and the surface, episodes ending at random steps."""
+
+    def move_goal(ex, gen):  # moves the copies between clusters
+        ex["goal_pose"][:, 0] = torch.rand(n, generator=gen)
+
+    return _rollout(POINTS, torch.tensor([0.1, 0.0, 0.03]), explore, move_goal, t_len, n, seed)
+
+
+def _rollout(anchors, box_centre, make, move_goal, t_len, n, seed):
+    """T explore groups from `make` with keypoints near random `anchors`, one box at
+    `box_centre`, `move_goal(ex, gen)` changing the goals, and random episode ends."""
     gen = torch.Generator().manual_seed(seed)
-    box = torch.cat([torch.tensor([0.1, 0.0, 0.03]), torch.tensor([0.02, 0.05, 0.01])])
+    box = torch.cat([box_centre, torch.tensor([0.02, 0.05, 0.01])])
     boxes = torch.cat([box, torch.eye(3).reshape(9)]).expand(n, 1, 15)
     steps = []
     for _ in range(t_len):
-        anchor = POINTS[torch.randint(0, 4, (n, 4), generator=gen)]
+        anchor = anchors[torch.randint(0, len(anchors), (n, 4), generator=gen)]
         lift = torch.rand(n, 4, 1, generator=gen) * torch.tensor([0.0, 0.0, 0.08])
         kp = anchor + lift + 0.002 * torch.randn(n, 4, 3, generator=gen)
         force = (torch.rand(n, 4, generator=gen) > 0.4).float()
-        ex = explore(kp, force, obstacles=boxes)
-        ex["goal_pose"][:, 0] = torch.rand(n, generator=gen)  # moves the copies between clusters
+        ex = make(kp, force, obstacles=boxes)
+        move_goal(ex, gen)
         steps.append(ex)
-    dones = torch.rand(t_len, n, generator=gen) > 0.7
-    return steps, dones
+    return steps, torch.rand(t_len, n, generator=gen) > 0.7
 
 
 @pytest.mark.parametrize(
@@ -645,22 +654,13 @@ def test_a_single_part_context_is_the_same_with_or_without_part_labels():
 
 def _two_part_random_steps(t_len: int = 6, n: int = 2, seed: int = 0):
     """`_random_steps` over both parts: keypoints near either part's points."""
-    gen = torch.Generator().manual_seed(seed)
-    world = torch.cat([POINTS, BASE_WORLD])
-    box = torch.cat(
-        [BASE_WORLD[0] + torch.tensor([0.0, 0.0, 0.03]), torch.tensor([0.02, 0.05, 0.01])]
-    )
-    boxes = torch.cat([box, torch.eye(3).reshape(9)]).expand(n, 1, 15)
-    steps = []
-    for _ in range(t_len):
-        anchor = world[torch.randint(0, 8, (n, 4), generator=gen)]
-        lift = torch.rand(n, 4, 1, generator=gen) * torch.tensor([0.0, 0.0, 0.08])
-        kp = anchor + lift + 0.002 * torch.randn(n, 4, 3, generator=gen)
-        force = (torch.rand(n, 4, generator=gen) > 0.4).float()
-        ex = two_part_explore(kp, force, obstacles=boxes)
+
+    def move_goal(ex, gen):
         ex["part_goal"][:, 0, 0] = torch.rand(n, generator=gen)
-        steps.append(ex)
-    return steps, torch.rand(t_len, n, generator=gen) > 0.7
+
+    world = torch.cat([POINTS, BASE_WORLD])
+    centre = BASE_WORLD[0] + torch.tensor([0.0, 0.0, 0.03])
+    return _rollout(world, centre, two_part_explore, move_goal, t_len, n, seed)
 
 
 @pytest.mark.parametrize(
