@@ -175,6 +175,10 @@ EXPLORE_KEYS = (
 )
 
 
+# The explore keys of the object's pose, goal and rotation: the target's, or every part's.
+_POSE_KEYS = (("object_pose", "goal_pose", "object_rot"), ("part_pose", "part_goal", "part_rot"))
+
+
 def explore_rows(explore: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """The `EXPLORE_KEYS` entries an explore group has (what a rollout keeps of each step)."""
     return {k: explore[k] for k in EXPLORE_KEYS if k in explore}
@@ -724,14 +728,9 @@ class ContactExplorer(Bonus):
         if self.hash is None:
             s = torch.zeros(explore["object_pose"].shape[0], dtype=torch.long)
         else:
-            if self.num_parts == 1:
-                state = self.object_state(
-                    explore["object_pose"], explore["goal_pose"], explore.get("object_rot")
-                )
-            else:
-                state = self.object_state(
-                    explore["part_pose"], explore["part_goal"], explore.get("part_rot")
-                )
+            # Several target parts: every part's pose, goal and rotation.
+            pose, goal, rot = _POSE_KEYS[self.num_parts > 1]
+            state = self.object_state(explore[pose], explore[goal], explore.get(rot))
             s = self.hash.hash(state)
             if update_counts:
                 self.hash.observe(state)

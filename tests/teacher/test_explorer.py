@@ -514,18 +514,12 @@ BASE_WORLD = BASE_POINTS @ BASE_ROT.T + BASE_POSE[:3]
 
 
 def two_part_context(n: int = 2) -> ExploreContext:
-    return ExploreContext(
-        num_envs=n,
-        keypoint_finger=torch.tensor([0, 0, 1, 1]),
+    return dataclasses.replace(
+        context(n),
         surface_points=torch.cat([POINTS, BASE_POINTS]),
         surface_normals=torch.cat([NORMALS, NORMALS]),
         surface_regions=torch.tensor([0, 0, 1, 1, 2, 2, 3, 3]),
         num_regions=4,
-        contact_distance=0.005,
-        contact_force=0.01,
-        privileged_dim=4,
-        action_dim=2,
-        kernel_scale=0.03,
         surface_part=torch.tensor([0, 0, 0, 0, 1, 1, 1, 1]),
     )
 
