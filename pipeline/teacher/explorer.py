@@ -32,6 +32,7 @@ from typing import Literal
 import torch
 
 from pipeline.sim.tasks.base import quat_to_mat
+from pipeline.teacher.occlusion import occlude_points
 from pipeline.teacher.state_hash import StateHash, StateHashConfig
 
 
@@ -47,11 +48,12 @@ class ContactExplorerConfig:
     # delta (m) of the energy kernel; None: the task's (0.03 m on the hand tasks, as in the
     # authors' code; the paper gives none).
     kernel_scale: float | None = None
-    # The ray-box occlusion mask: once per region centre, applied to the region's points
-    # (default; within the bonus budget, but on the authors' retrieval scene more than 1% off
-    # the paper's value in 28-40% of the finger-steps with energy), per surface point (the
-    # paper's: within 0.1% of it, at 3-4x the cost) or off (`benchmarks/occlusion_modes.py`).
-    occlusion: Literal["region", "point", "off"] = "region"
+    # The ray-box occlusion mask: per surface point (the paper's test, default; on a CPU one
+    # compiled loop, `occlusion.py`, at about the region mode's cost), once per region centre
+    # applied to the region's points (batched torch 3-4x cheaper than the point mode's, but on
+    # the authors' retrieval scene more than 1% off the paper's value in 28-40% of the
+    # finger-steps with energy) or off (`benchmarks/occlusion_modes.py`).
+    occlusion: Literal["region", "point", "off"] = "point"
     # Region mode: region terms below this fraction of their finger's energy skip the test.
     # (Point mode does not use it: there the error is not bounded relative to the result, as
     # with the large terms blocked the skipped ones are all that is left; 1e-4 put 4-7% of
@@ -540,7 +542,10 @@ class ContactExplorer(Bonus):
         e = w_obj.mul_(w_kp).mul_(dist.mul_(rate).exp_()).reshape(n, f, -1)  # (N, F, M)
         occlusion = self.cfg.occlusion if obstacles is not None and obstacles.shape[1] else "off"
         if occlusion == "point":
-            e = self._mask_occluded(
+            # On a CPU one compiled loop (`occlusion.py`: the same culling and slab test,
+            # without the batched path's gathers, which cost several times the tests).
+            mask = self._mask_occluded if e.device.type != "cpu" else self._occlude_compiled
+            e = mask(
                 e,
                 kp,
                 sp.points0[None] * sc,
@@ -557,6 +562,11 @@ class ContactExplorer(Bonus):
     @property
     def kernel_scale(self) -> float:
         return self.cfg.kernel_scale or self.ctx.kernel_scale
+
+    def _occlude_compiled(self, w, kp, ends, obstacles, groups, group_of=None) -> torch.Tensor:
+        """`_mask_occluded`'s point mode as `occlusion.occlude_points` (CPU tensors)."""
+        group_of = self.regions if group_of is None else group_of
+        return occlude_points(w, kp, ends, obstacles, groups, group_of, self.cfg.occlusion_floor)
 
     def _mask_occluded(self, w, kp, ends, obstacles, groups=None, group_of=None) -> torch.Tensor:
         """w (N, F, Q) with the terms whose segment keypoint[n, f] -> ends[n, q] crosses an

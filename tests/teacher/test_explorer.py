@@ -444,7 +444,12 @@ def test_hash_buffer_keeps_the_newest_states_of_a_batch_larger_than_itself():
     assert int(h.buffer_len) == 4
 
 
-def test_point_occlusion_culling_changes_no_term_on_the_retrieval_scene():
+# The point mode's two implementations: batched torch (a GPU's) and the compiled CPU loop.
+POINT_MASKS = ["_mask_occluded", "_occlude_compiled"]
+
+
+@pytest.mark.parametrize("path", POINT_MASKS)
+def test_point_occlusion_culling_changes_no_term_on_the_retrieval_scene(path):
     """The per-point mask clears whole regions against a box by separating planes before any
     ray test; on the authors' retrieval box (walls and floor hugging the object) and keypoints
     all around it, the result must equal a slab test of every (keypoint, point, box)."""
@@ -461,7 +466,7 @@ def test_point_occlusion_culling_changes_no_term_on_the_retrieval_scene():
     kp[:, 0] = torch.tensor([0.04, 0.0, 0.02])  # in the far gap, level with the rim
     ends = ce.points0[None].expand(n, -1, -1)
     w = torch.rand(n, f, ends.shape[1], generator=gen) + 0.1
-    got = ce._mask_occluded(w, kp, ends, boxes, groups=ce._region_corners0[None])
+    got = getattr(ce, path)(w, kp, ends, boxes, groups=ce._region_corners0[None])
     o = to_box_frames(kp.reshape(n, f, 3), boxes)  # (N, B, F, 3)
     e = to_box_frames(ends, boxes)  # (N, B, Q, 3)
     half = boxes[..., 3:6]
@@ -475,7 +480,8 @@ def test_point_occlusion_culling_changes_no_term_on_the_retrieval_scene():
     assert 0.05 < hit.float().mean() < 0.95  # the case tests something both ways
 
 
-def test_point_occlusion_skips_only_terms_below_the_floor_and_stays_within_its_bound():
+@pytest.mark.parametrize("path", POINT_MASKS)
+def test_point_occlusion_skips_only_terms_below_the_floor_and_stays_within_its_bound(path):
     """Terms whose weight is under `occlusion_floor` keep their value untested; every other
     term is tested, so a finger's energy is off the every-term value by at most Q x floor."""
     with BatchedSim("retrieval", num_envs=4, seed=0, threads=1) as sim:
@@ -495,13 +501,41 @@ def test_point_occlusion_skips_only_terms_below_the_floor_and_stays_within_its_b
     w = torch.rand(n, f, ends.shape[1], generator=gen)
     w[..., ::2] *= 1e-2 * floor
     groups = ce._region_corners0[None]
-    got = ce._mask_occluded(w, kp, ends, boxes, groups=groups)
+    got = getattr(ce, path)(w, kp, ends, boxes, groups=groups)
     want = exact._mask_occluded(w, kp, ends, boxes, groups=groups)
     small = w <= floor
     assert torch.equal(got[small], w[small])  # untested: kept as they are
     assert torch.equal(got[~small], want[~small])  # tested: as the every-term test
     assert (want[small] == 0).any()  # some of the untested were in fact blocked
     assert ((got - want).sum(-1).abs() <= w.shape[-1] * floor).all()
+
+
+def test_the_compiled_point_test_is_the_batched_one_among_turned_boxes():
+    """Boxes at random poses, sizes and places around and through the object, keypoints all
+    about: the CPU loop and the batched test zero the same terms."""
+    with BatchedSim("retrieval", num_envs=2, seed=0, threads=1) as sim:
+        ctx = explore_context(sim)
+    ce = ContactExplorer(ctx, ContactExplorerConfig(occlusion="point", occlusion_floor=0.0))
+    gen = torch.Generator().manual_seed(3)
+    n, f, b = 16, 4, 6
+    quat = torch.nn.functional.normalize(torch.randn(n, b, 4, generator=gen), dim=-1)
+    boxes = torch.cat(
+        [
+            (torch.rand(n, b, 3, generator=gen) - 0.5) * 0.3,
+            0.005 + 0.06 * torch.rand(n, b, 3, generator=gen),
+            quat_to_mat(quat).reshape(n, b, 9),
+        ],
+        -1,
+    )
+    kp = (torch.rand(n, f, 3, generator=gen) - 0.5) * 0.4
+    ends = ce.points0[None].expand(n, -1, -1)
+    w = torch.rand(n, f, ends.shape[1], generator=gen) + 0.1
+    groups = ce._region_corners0[None]
+    want = ce._mask_occluded(w, kp, ends, boxes, groups=groups)
+    got = ce._occlude_compiled(w, kp, ends, boxes, groups=groups)
+    blocked = want == 0
+    assert 0.05 < blocked.float().mean() < 0.95  # the case tests something both ways
+    assert torch.equal(got, want)
 
 
 # ----- several target parts (the opening tasks' lid and base) ----------------------------------
