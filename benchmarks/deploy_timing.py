@@ -13,7 +13,9 @@ can remove; it is reported, split into camera delay, wait and loop work. The rig
 own process as in the dry run (`--variants default,in_process_rig` compares the old threads).
 The loop's phase lock (default) ticks just after the slowest delivery; `--variants
 default,free_phase` compares it with a free-running phase (which adds up to one 33 ms frame
-period of waiting): see `floor`.
+period of waiting): see `floor`. The fused cloud is built in the polling thread when its frames
+arrive (`--variants default,no_prebuild` builds it in the tick); the printout gives the share
+of ticks that found it built.
 """
 
 from __future__ import annotations
@@ -34,16 +36,21 @@ from pipeline.teacher.checkpoint import CheckpointError
 
 # Issue 21's targets: on the loop's own part of the latency (its work from tick to send), not
 # the camera's delivery delay, which is a property of the rig.
+COMMITTED = Path(__file__).resolve().parents[1] / "data" / "checkpoints"
 TARGETS = {"period_p99_dev_ms": 1.0, "tick_to_send_p99_ms": 10.0, "overruns": 0}
 
 
 def student_path(arg: str | None, tmp: Path) -> tuple[Path, str]:
-    """The student to run: --student, else the newest trained one, else a random-init one."""
+    """The student to run: --student, else the newest trained one, else the committed one
+    (data/checkpoints/, what a fresh clone has), else a random-init one."""
     if arg:
         return Path(arg), "given"
     try:
         return latest_student(DEFAULT_TASK), "newest trained"
     except CheckpointError:
+        committed = COMMITTED / f"{DEFAULT_TASK}_student.safetensors"
+        if committed.is_file():
+            return committed, f"committed ({committed})"
         torch.manual_seed(0)
         path = tmp / "student.safetensors"
         save_student(path, Student(), {"task": DEFAULT_TASK})
@@ -64,6 +71,11 @@ VARIANTS = {
     "in_process_rig": {"sim": {"separate_process": False}},
     # Masks and cropped views made in the tick that uses a frame, not when it arrives.
     "no_prepare": {"prepare_frames": False},
+    # The fused cloud built in the tick, not ahead in the polling thread when its frames arrive.
+    "no_prebuild": {"prebuild_cloud": False},
+    # A tick whose prebuild is still in progress: builds at once / waits up to a period for it.
+    "prebuild_no_wait": {"prebuild_wait_s": 0.0},
+    "prebuild_wait_period": {"prebuild_wait_s": 0.1},
     # The student's per-frame encoder as torch's module, not the in-memory ONNX graph.
     "torch_encoder": {"deploy": {"encoder": "torch"}},
     # Both: the loop as it was before issue 21's last changes.
@@ -71,6 +83,7 @@ VARIANTS = {
         "sim": {"separate_process": False},
         "deploy": {"encoder": "torch"},
         "prepare_frames": False,
+        "prebuild_cloud": False,
     },
 }
 
@@ -175,7 +188,8 @@ def main() -> None:
                 f"  {'':12s} loop work p50 / p99: observation (poll, fused cloud, history) "
                 f"{s['observe_p50_ms']:.1f} / {s['observe_p99_ms']:.1f}, student "
                 f"{s['decide_p50_ms']:.1f} / {s['decide_p99_ms']:.1f}, send (controller, "
-                f"safety) {s['send_p50_ms']:.1f} / {s['send_p99_ms']:.1f} ms"
+                f"safety) {s['send_p50_ms']:.1f} / {s['send_p99_ms']:.1f} ms | cloud prebuilt "
+                f"in {100 * s['cloud_prebuilt_share']:.0f}% of ticks"
             )
     print("  targets: " + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in met.items()))
     out = Path(args.out)

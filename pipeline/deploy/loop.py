@@ -1,15 +1,18 @@
 """The asynchronous 10 Hz control loop: sensors at their own rates, a drift-free tick, safety.
 
 Threads: each camera delivers frames at its native rate (its own thread, or the driver's), a
-poller thread moves new camera frames and joint states into one small ring buffer per sensor,
-and the control tick runs in the caller's thread. Each tick, in order:
+poller thread moves new camera frames and joint states into one small ring buffer per sensor
+(and, as they arrive, masks and crops each frame and builds the fused cloud of the newest frame
+of every camera: `ControlLoop.prebuild`), and the control tick runs in the caller's thread.
+Each tick, in order:
 
 1. wait for the tick's absolute deadline t_k = t_0 + k / rate (sleep, then a short spin);
 2. take from each sensor the newest sample stamped at or before t_k; a sensor with none, or
    one older than `max_sensor_age_s`, makes the tick hold the robot and report it (an
    open-loop replay, blind by design, holds for stale joint readings only);
 3. build the observation with the perception code of training (mask provider, fused point
-   cloud, two-step history);
+   cloud, two-step history); the cloud is the poller's when it was built from exactly the
+   frames the tick took, else built here;
 4. ask the action source (the student, or a recorded episode) for the action;
 5. send it (the robot runs it through the training controller and the safety layer);
 6. hand everything the tick saw and sent to the recorder (its own thread).
@@ -41,7 +44,7 @@ import torch
 from pipeline.deploy.robot import EpisodeOutcome, JointState, Robot
 from pipeline.distill.student import ObservationHistory, Student
 from pipeline.perception.cameras import Camera, Frame
-from pipeline.perception.pointcloud import EmptyPointCloudError, PointCloudBuilder
+from pipeline.perception.pointcloud import BuiltCloud, EmptyPointCloudError, PointCloudBuilder
 
 # ----- per-sensor ring buffers ----------------------------------------------------------------
 
@@ -98,6 +101,11 @@ class SensorBuffer[T]:
         with self._lock:
             return self._samples[-1] if self._samples else None
 
+    def interval(self) -> float | None:
+        """Time between the two newest samples' stamps (None with fewer than two)."""
+        with self._lock:
+            return self._stamps[-1] - self._stamps[-2] if len(self._stamps) > 1 else None
+
 
 Source = Callable[[], "tuple[float, Any] | None"]  # -> (timestamp, value) or None
 
@@ -113,34 +121,45 @@ class SensorPoller:
         sources: Sequence[tuple[SensorBuffer, Source]],
         rate_hz: float = 200.0,
         on_new: Callable[[str, Any], None] | None = None,
+        after_poll: Callable[[list[str]], None] | None = None,
     ):
-        """on_new(buffer name, value): called with each new sample, in the polling thread
-        (the loop prepares a frame's view there); its errors are ignored (the tick that uses
-        the sample meets them again)."""
+        """on_new(buffer name, value): called with each new sample, by whichever thread
+        polls (the loop prepares a frame's view there); after_poll(buffer names): called in
+        the polling thread only, after one of its own polls found new samples and their
+        on_new calls (the loop builds the newest frames' cloud there). Errors of both are
+        ignored (the tick that uses the sample meets them again)."""
         if not rate_hz > 0:
             raise ValueError(f"poll rate must be > 0, got {rate_hz}")
         self.sources = list(sources)
         self.on_new = on_new
+        self.after_poll = after_poll
         self.period = 1.0 / rate_hz
         self.errors: dict[str, str] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
-    def poll_once(self) -> None:
-        """Read every source once."""
+    def poll_once(self) -> list[str]:
+        """Read every source once; returns the names of the buffers that got a new sample."""
+        new = []
         for buf, read in self.sources:
             try:
                 got = read()
             except Exception as e:  # a driver error must not kill the loop: it goes stale
                 self.errors[buf.name] = f"{type(e).__name__}: {e}"
                 continue
-            if got is not None and buf.push(got[0], got[1]) and self.on_new is not None:
-                with contextlib.suppress(Exception):
-                    self.on_new(buf.name, got[1])
+            if got is not None and buf.push(got[0], got[1]):
+                new.append(buf.name)
+                if self.on_new is not None:
+                    with contextlib.suppress(Exception):
+                        self.on_new(buf.name, got[1])
+        return new
 
     def _run(self) -> None:
         while not self._stop.wait(self.period):
-            self.poll_once()
+            new = self.poll_once()
+            if new and self.after_poll is not None:
+                with contextlib.suppress(Exception):
+                    self.after_poll(new)
 
     def start(self) -> None:
         """Start polling in a daemon thread."""
@@ -410,6 +429,21 @@ class LoopTuning:
     # not in the tick that uses it: 0.4-0.8 ms less work per tick with two cameras (a frame
     # that arrives in the tick's own poll is still done there).
     prepare_frames: bool = True
+    # Build the fused cloud (fuse, voxel means, farthest point sampling: most of the
+    # observation phase) in the polling thread when a frame completes the set the next tick
+    # will most likely take: the newest frame of every camera, stamped before that tick,
+    # delivered within one frame interval of it and younger than `max_sensor_age_s` (about one
+    # build per tick). A tick that takes exactly those frames (and masks) uses that cloud,
+    # waiting for it if it is still being built (up to `prebuild_wait_s`), instead of building
+    # it: the same function of the same inputs, so the same cloud. Any other set (a frame that
+    # arrives in the tick's own poll, a late camera) is built in the tick. Off for open-loop
+    # sources (a replay sends before it builds).
+    prebuild_cloud: bool = True
+    # s a tick waits for a prebuild of its frames still in progress before it builds the cloud
+    # itself (0: never waits). About one build in the tick: the polling thread runs at normal
+    # priority, and on a loaded machine (10 s dry runs, load 11) a tick that waited for it
+    # waited 7.5 ms at p50 and 24 ms at worst, where its own build took 3-3.5 ms.
+    prebuild_wait_s: float = 0.003
 
     def __post_init__(self) -> None:
         if not self.phase_lock_s > 0 or self.phase_margin_s < 0:
@@ -420,6 +454,8 @@ class LoopTuning:
             raise ValueError("poll_hz must be > 0 and buffer_size >= 1")
         if self.spin_s < 0:
             raise ValueError(f"spin_s must be >= 0, got {self.spin_s}")
+        if self.prebuild_wait_s < 0:
+            raise ValueError(f"prebuild_wait_s must be >= 0, got {self.prebuild_wait_s}")
         if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:
             raise ValueError(f"realtime_priority must be in 1..99, got {self.realtime_priority}")
 
@@ -479,6 +515,7 @@ class TickRecord:
     targets: np.ndarray | None = None  # (23,) joint targets after the safety layer
     limited: tuple[str, ...] = ()  # safety limits that changed the targets
     num_voxels: int | None = None  # occupied voxels of the cloud (padding below 1024)
+    cloud_prebuilt: bool = False  # the cloud came built from the polling thread (prebuild)
 
     @property
     def held(self) -> bool:
@@ -541,6 +578,18 @@ class SensorWarmupError(RuntimeError):
 
 
 MaskProvider = Callable[[Frame], np.ndarray]  # frame -> (H, W) bool target mask
+PREBUILT = 3  # frame sets whose fused clouds the loop keeps built ahead (the newest)
+
+
+@dataclass(eq=False)
+class _Prebuild:
+    """The fused cloud of one frame set, built by the polling thread ahead of the tick."""
+
+    frames: tuple[Frame, ...]  # the newest of each camera, in the loop's camera order
+    done: threading.Event = field(default_factory=threading.Event)
+    # Set before `done`: the masks built with, and the cloud (None if its build failed).
+    masks: tuple[np.ndarray, ...] = ()
+    cloud: BuiltCloud | None = None
 
 
 class ControlLoop:
@@ -587,10 +636,17 @@ class ControlLoop:
             + [(self.frames[c.name], camera_source(c)) for c in self.cameras],
             cfg.tuning.poll_hz,
             on_new=self._arrived,
+            after_poll=self._polled,
         )
         # A frame's target mask, made once per frame (by frame identity; the newest few kept).
         self._masks: dict[int, tuple[Frame, np.ndarray]] = {}
         self._masks_lock = threading.Lock()
+        # Fused clouds built ahead by the polling thread, by their frames' identities (the
+        # entries hold the frames, so no other frame can take their ids); the newest PREBUILT.
+        self._prebuilds = cfg.tuning.prebuild_cloud and source.needs_observation
+        self._prebuilt: dict[tuple[int, ...], _Prebuild] = {}
+        self._prebuilt_lock = threading.Lock()
+        self._sched: TickScheduler | None = None  # while the loop ticks (not while it locks)
 
     def _mask_of(self, frame: Frame) -> np.ndarray:
         with self._masks_lock:
@@ -611,6 +667,79 @@ class ControlLoop:
         if name in self.frames and self.cfg.tuning.prepare_frames and prepare is not None:
             prepare(value, self._mask_of(value))
 
+    def _polled(self, names: list[str]) -> None:
+        """The polling thread found new samples (and prepared them): a new frame makes a new
+        set of the newest frames, whose cloud is built now."""
+        if self._sched is not None and any(n in self.frames for n in names):
+            self.prebuild()
+
+    def prebuild(self) -> BuiltCloud | None:
+        """Build the fused cloud of the newest frame of every camera, if each is younger than
+        `max_sensor_age_s`, the set is not built yet and, while the loop ticks, it is the set
+        the next tick will most likely take (`_for_tick`), and keep it for the tick that takes
+        exactly these frames. Returns it; None when there is no such set, or when the build
+        failed (an empty cloud: the tick taking these frames builds them and meets the error)."""
+        if not self._prebuilds:
+            return None
+        sched = self._sched
+        deadline = None if sched is None else sched.next_deadline
+        now = time.monotonic()
+        newest = []
+        for buf in self.frames.values():
+            s = buf.latest()
+            if s is None or now - s.timestamp > self.cfg.max_sensor_age_s:
+                return None
+            if deadline is not None and not self._for_tick(buf, s, deadline):
+                return None
+            newest.append(s)
+        frames = tuple(s.value for s in newest)
+        key = tuple(map(id, frames))
+        entry = _Prebuild(frames)
+        with self._prebuilt_lock:
+            if key in self._prebuilt:
+                return None
+            self._prebuilt[key] = entry  # before building: a tick taking these frames waits
+            while len(self._prebuilt) > PREBUILT:
+                del self._prebuilt[next(iter(self._prebuilt))]
+        try:
+            with contextlib.suppress(Exception):
+                entry.masks = tuple(self._mask_of(f) for f in frames)
+                entry.cloud = self.builder.build(list(frames), list(entry.masks))
+        finally:
+            entry.done.set()
+        return entry.cloud
+
+    @staticmethod
+    def _for_tick(buf: SensorBuffer, s: Sample, deadline: float) -> bool:
+        """Whether the tick at `deadline` will most likely take frame `s` of camera `buf`:
+        stamped before the tick and delivered within one frame interval of it. Building only
+        such sets costs about one build per tick, not one per frame arrival (two 30 Hz
+        cameras deliver six frames a 10 Hz tick)."""
+        gap = buf.interval()
+        return gap is not None and s.timestamp <= deadline and s.received > deadline - gap
+
+    def _prebuilt_for(self, frames: Sequence[Frame]) -> _Prebuild | None:
+        """The finished prebuild of exactly these frames (the same objects, in camera order),
+        waited for while the polling thread builds it (up to `prebuild_wait_s`), or None."""
+        with self._prebuilt_lock:
+            entry = self._prebuilt.get(tuple(map(id, frames)))
+        if entry is None or any(a is not b for a, b in zip(entry.frames, frames, strict=True)):
+            return None
+        if not entry.done.wait(self.cfg.tuning.prebuild_wait_s):
+            return None
+        return entry if entry.cloud is not None else None
+
+    def _cloud(self, rec: TickRecord, frames: list[Frame]) -> BuiltCloud:
+        """The tick's fused cloud: prebuilt from exactly these frames and masks, else built."""
+        # The prebuild first: waiting for it also waits for the masks it makes.
+        entry = self._prebuilt_for(frames) if self._prebuilds else None
+        masks = [self._mask_of(f) for f in frames]
+        if entry is not None and all(a is b for a, b in zip(entry.masks, masks, strict=True)):
+            assert entry.cloud is not None
+            rec.cloud_prebuilt = True
+            return entry.cloud
+        return self.builder.build(frames, masks)
+
     def request_stop(self, reason: str) -> None:
         """End the run after the current tick (safe to call from a signal handler)."""
         if self.stop_reason is None:
@@ -630,6 +759,7 @@ class ControlLoop:
                 self.source.reset()
                 sched = TickScheduler(cfg.rate_hz, cfg.tuning.spin_s, self.stop_event)
                 sched.start(self._lock_phase() if cfg.tuning.phase_lock else None)
+                self._sched = sched
                 end = None if cfg.duration_s is None else sched.deadline(0) + cfg.duration_s
                 step = 0  # actions sent so far (the source's index)
                 hold_since: float | None = None
@@ -662,11 +792,14 @@ class ControlLoop:
                     elif cfg.stop_on_success and self.status is not None and self.status().success:
                         self.request_stop("task success")
         finally:
+            self._sched = None
             # Phase: stop safely, whatever ended the run (exception, signal, budget).
             try:
                 self.robot.hold()
             finally:
                 self.poller.stop()
+                with self._prebuilt_lock:
+                    self._prebuilt.clear()  # (the frames they hold)
                 if self.recorder is not None:
                     self.recorder.event(time.monotonic(), f"stop: {self.stop_reason or 'error'}")
                     self.recorder.close()
@@ -754,9 +887,10 @@ class ControlLoop:
         open_loop = not self.source.needs_observation
         if open_loop and self._act_and_send(rec, step, None, None):
             return rec, True
-        # Phase: observation, with the perception code of training.
+        # Phase: observation, with the perception code of training (the cloud prebuilt from
+        # these frames when the last of them arrived, or built now).
         try:
-            built = self.builder.build(used, [self._mask_of(f) for f in used])
+            built = self._cloud(rec, used)
         except EmptyPointCloudError as e:
             if rec.sent is not None:  # sent already: record the tick without a cloud
                 self._finish(rec, joint.value, None, used)

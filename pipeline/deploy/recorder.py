@@ -435,6 +435,8 @@ def timing_stats(records: Sequence[TickRecord], rate_hz: float) -> dict[str, Any
     observe = _ms([r.observed - r.start for r in closed])  # type: ignore[operator]
     decide = _ms([r.decided - r.observed for r in closed])  # type: ignore[operator]
     send = _ms([r.sent - r.decided for r in closed])  # type: ignore[operator]
+    # Of those ticks, the share whose cloud the polling thread had built (prebuild_cloud).
+    prebuilt = sum(r.cloud_prebuilt for r in closed) / len(closed) if closed else None
     holds = [r for r in records if r.held]
     reasons = Counter((r.hold_reason or "").split(":")[0] for r in holds)
     limited = Counter(k for r in records for k in r.limited)
@@ -471,6 +473,7 @@ def timing_stats(records: Sequence[TickRecord], rate_hz: float) -> dict[str, Any
         "decide_p99_ms": _pct(decide, 99),
         "send_p50_ms": _pct(send, 50),
         "send_p99_ms": _pct(send, 99),
+        "cloud_prebuilt_share": prebuilt,
         "overruns": sum(r.overrun for r in records),
         "skipped_ticks": int(sum(r.skipped for r in records)),
         "holds": len(holds),
@@ -493,6 +496,8 @@ def format_timing(stats: dict[str, Any]) -> str:
             f"{f('decide_p50_ms')} / {f('decide_p99_ms')}, send {f('send_p50_ms')} / "
             f"{f('send_p99_ms')}"
         )
+        if stats.get("cloud_prebuilt_share") is not None:
+            split += f", cloud prebuilt in {100 * stats['cloud_prebuilt_share']:.0f}% of ticks"
     return (
         f"period {f('period_mean_ms', 2)} ms mean, p99 dev {f('period_p99_dev_ms', 2)} ms; "
         f"sensor-to-action p50 {f('latency_p50_ms')} / p99 {f('latency_p99_ms')} ms "

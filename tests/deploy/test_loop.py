@@ -316,8 +316,10 @@ def test_frames_are_masked_and_prepared_when_they_arrive_not_in_the_tick():
     cams = [FakeCamera("left"), FakeCamera("right")]
     builder = PreparingBuilder()
     masks = []
+    # Every tick builds its own cloud here (the prebuilt cloud: test_prebuild.py).
+    tuning = LoopTuning(phase_lock=False, prebuild_cloud=False)
     loop = ControlLoop(
-        LoopConfig(rate_hz=20.0, max_steps=8, tuning=LoopTuning(phase_lock=False)),
+        LoopConfig(rate_hz=20.0, max_steps=8, tuning=tuning),
         FakeRobot(), cams, ZeroSource(), builder,  # type: ignore[arg-type]
         lambda f: masks.append(f) or np.zeros(f.shape, bool),
     )  # fmt: skip

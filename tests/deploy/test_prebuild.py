@@ -1,0 +1,339 @@
+"""The loop's prebuilt cloud: built in the polling thread when a frame completes a fresh set,
+reused by the tick that takes exactly those frames and masks, identical to the tick's own."""
+
+from __future__ import annotations
+
+import pipeline  # noqa: F401  (first: sets OpenMP env vars before anything loads torch)
+
+# isort: split
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from pipeline.deploy.loop import ActionSource, ControlLoop, LoopConfig, LoopTuning, Tick
+from pipeline.perception.calibration import (
+    CameraCalibration,
+    Extrinsics,
+    Intrinsics,
+    RigCalibration,
+)
+from pipeline.perception.cameras import Camera, Frame
+from pipeline.perception.pointcloud import PointCloudBuilder
+from tests.deploy.test_loop import BlindSource, FakeRobot, ListSink
+
+INTR = Intrinsics.d435(64, 48)
+RIG = RigCalibration(
+    (
+        CameraCalibration("left", INTR, Extrinsics.identity()),
+        CameraCalibration(
+            "right", INTR, Extrinsics.from_rotation_translation(np.eye(3), (0.1, 0, 0))
+        ),
+    ),
+    np.array([-1.0, -1.0, 0.5]),
+    np.array([1.0, 1.0, 1.5]),
+)
+
+
+def make_builder() -> PointCloudBuilder:
+    # Small: FPS and the voxel cap both run on two 64x48 views (~6k points).
+    return PointCloudBuilder(RIG, num_points=256, max_fps_points=512)
+
+
+def mask(frame: Frame) -> np.ndarray:
+    return frame.depth < 1.0  # a new array per call, as a real provider
+
+
+def frame(camera: str, stamp: float, seed: int) -> Frame:
+    rng = np.random.default_rng(seed)
+    depth = (0.8 + 0.4 * rng.random((48, 64))).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.05] = 0.0
+    return Frame(depth, stamp, camera)
+
+
+class ManualCamera(Camera):
+    """Delivers whatever frame the test set last (the same object until it is replaced)."""
+
+    def __init__(self, name: str):
+        self._cal = RIG.camera(name)
+        self.frame: Frame | None = None
+
+    @property
+    def calibration(self) -> CameraCalibration:
+        return self._cal
+
+    def latest(self) -> Frame | None:
+        return self.frame
+
+
+class StreamCamera(ManualCamera):
+    """40 Hz frames, each delivered 10 ms after its capture (one Frame object per capture)."""
+
+    rate, delay = 40.0, 0.010
+
+    def __init__(self, name: str, seed: int):
+        super().__init__(name)
+        self.seed = seed
+
+    def latest(self) -> Frame | None:
+        k = int(np.floor((time.monotonic() - self.delay) * self.rate))
+        if self.frame is None or self.frame.timestamp != k / self.rate:
+            self.frame = frame(self.name, k / self.rate, self.seed * 1_000_003 + k)
+        return self.frame
+
+
+def stream_loop(
+    source: ActionSource, steps: int, **tuning
+) -> tuple[ControlLoop, CountingBuilder, CloudSink]:
+    """A 20 Hz loop on two 40 Hz streams, phase-locked to tick 10 ms after their delivery
+    (at a random phase, a tick just after a delivery finds the frame not yet polled)."""
+    builder, sink = CountingBuilder(), CloudSink()
+    tuning = dict(phase_lock=True, phase_lock_s=0.3, phase_margin_s=0.01) | tuning
+    loop = ControlLoop(
+        LoopConfig(rate_hz=20.0, max_steps=steps, tuning=LoopTuning(**tuning)),
+        FakeRobot(), [StreamCamera("left", 1), StreamCamera("right", 2)], source, builder, mask,
+        recorder=sink, log=lambda line: None,
+    )  # fmt: skip
+    return loop, builder, sink
+
+
+class CloudSource(ActionSource):
+    """Acts on the newest cloud: its first 22 x coordinates (so an action shows the cloud)."""
+
+    name = "cloud"
+
+    def act(self, step, points, proprio):
+        return points[-1, :22, 0].numpy().astype(np.float64)
+
+
+class CloudSink(ListSink):
+    def write(self, record, joint, cloud, frames) -> None:
+        self.records.append((record, cloud, list(frames)))
+
+
+class CountingBuilder(PointCloudBuilder):
+    """Counts builds by thread; a build outside the main thread takes `delay` s longer."""
+
+    def __init__(self, delay: float = 0.0):
+        super().__init__(RIG, num_points=256, max_fps_points=512)
+        self.delay = delay
+        self.threads: list[str] = []
+
+    def build(self, frames, masks=None):
+        self.threads.append(threading.current_thread().name)
+        if threading.current_thread() is not threading.main_thread():
+            time.sleep(self.delay)
+        return super().build(frames, masks)
+
+
+def manual_loop(builder=None, **tuning) -> tuple[ControlLoop, dict[str, ManualCamera], CloudSink]:
+    cams = {n: ManualCamera(n) for n in ("left", "right")}
+    sink = CloudSink()
+    # (a generous max age: a loaded machine may take a while between these tests' steps)
+    cfg = LoopConfig(
+        rate_hz=20.0, max_sensor_age_s=2.0, tuning=LoopTuning(phase_lock=False, **tuning)
+    )
+    loop = ControlLoop(
+        cfg, FakeRobot(), list(cams.values()), CloudSource(), builder or make_builder(), mask,
+        recorder=sink,
+    )  # fmt: skip
+    return loop, cams, sink
+
+
+def deliver(loop: ControlLoop, cams: dict[str, ManualCamera], **frames: Frame) -> None:
+    """The cameras deliver these frames; one poll (from this thread) takes them in."""
+    for name, f in frames.items():
+        cams[name].frame = f
+    loop.poller.poll_once()
+
+
+def tick(loop: ControlLoop, sink: CloudSink, index: int = 0):
+    now = time.monotonic()
+    rec, finished = loop._tick(Tick(index, now, now, 0), index)
+    assert not finished and rec.sent is not None, rec.hold_reason
+    got, cloud, frames = sink.records[-1]
+    assert got is rec
+    return rec, cloud, frames
+
+
+def fresh_cloud(frames: list[Frame]) -> np.ndarray:
+    """What a tick builds from these frames, with a new builder and new masks."""
+    return make_builder().build(frames, [mask(f) for f in frames]).points
+
+
+def test_the_prebuilt_cloud_is_the_one_the_tick_would_build():
+    loop, cams, sink = manual_loop()
+    t = time.monotonic() - 0.01
+    fl, fr = frame("left", t, 1), frame("right", t + 0.003, 2)
+    deliver(loop, cams, left=fl, right=fr)  # (prepares both views, as the poller does)
+    built = loop.prebuild()
+    assert built is not None and built.num_voxels > 256  # the voxel cap and FPS both ran
+    want = make_builder().build([fl, fr], [mask(fl), mask(fr)])
+    assert np.array_equal(built.points, want.points)
+    assert (built.num_voxels, built.voxel_size) == (want.num_voxels, want.voxel_size)
+    # Unprepared views through the loop's own builder: the same cloud again.
+    again = loop.builder.build([fl, fr], [mask(fl), mask(fr)])
+    assert np.array_equal(built.points, again.points)
+    assert loop.prebuild() is None  # that set is built already
+    # The tick that takes exactly these frames uses it (the very object) and acts on it.
+    rec, cloud, frames = tick(loop, sink)
+    assert frames == [fl, fr] and frames[0] is fl and frames[1] is fr
+    assert rec.cloud_prebuilt and cloud is built.points
+    assert np.array_equal(rec.policy_action, built.points[:22, 0])
+
+
+def test_a_tick_that_took_other_frames_or_masks_builds_its_own():
+    builder = CountingBuilder()
+    loop, cams, sink = manual_loop(builder)
+    t = time.monotonic() - 0.05
+    fl1, fr1 = frame("left", t, 1), frame("right", t, 2)
+    deliver(loop, cams, left=fl1, right=fr1)
+    assert loop.prebuild() is not None and len(builder.threads) == 1
+    # A newer frame on one camera than the prebuilt set (it came in the tick's own poll).
+    fl2 = frame("left", t + 0.033, 3)
+    cams["left"].frame = fl2
+    rec, cloud, frames = tick(loop, sink, 0)
+    assert frames[0] is fl2 and frames[1] is fr1
+    assert not rec.cloud_prebuilt and len(builder.threads) == 2
+    assert np.array_equal(cloud, fresh_cloud([fl2, fr1]))
+    # Prebuilt now, that set is used ...
+    assert loop.prebuild() is not None
+    rec, cloud, _ = tick(loop, sink, 1)
+    assert rec.cloud_prebuilt and len(builder.threads) == 3
+    assert np.array_equal(cloud, fresh_cloud([fl2, fr1]))
+    # ... unless the tick's masks are not the objects it was built with (a mask evicted and
+    # made again): the same frames, built again.
+    loop._masks.clear()
+    rec, cloud, _ = tick(loop, sink, 2)
+    assert not rec.cloud_prebuilt and len(builder.threads) == 4
+    assert np.array_equal(cloud, fresh_cloud([fl2, fr1]))
+
+
+def test_only_complete_fresh_sets_are_prebuilt():
+    loop, cams, _ = manual_loop()
+    now = time.monotonic()
+    deliver(loop, cams, left=frame("left", now - 0.01, 1))
+    assert loop.prebuild() is None and not loop._prebuilt  # the right camera has no frame
+    deliver(loop, cams, right=frame("right", now - 3.0, 2))
+    assert loop.prebuild() is None and not loop._prebuilt  # ... one older than the max age
+    deliver(loop, cams, right=frame("right", now - 0.02, 3))
+    assert loop.prebuild() is not None and len(loop._prebuilt) == 1
+    # Off: nothing is prebuilt; an open-loop source (a replay) never prebuilds.
+    off, off_cams, _ = manual_loop(prebuild_cloud=False)
+    deliver(off, off_cams, left=frame("left", now, 1), right=frame("right", now, 2))
+    assert off.prebuild() is None and not off._prebuilt
+    blind = ControlLoop(
+        LoopConfig(rate_hz=20.0), FakeRobot(), list(off_cams.values()), BlindSource(),
+        make_builder(), mask,
+    )  # fmt: skip
+    blind.poller.poll_once()
+    assert blind.prebuild() is None and not blind._prebuilt
+
+
+def test_the_cache_keeps_the_newest_few_sets():
+    from pipeline.deploy.loop import PREBUILT
+
+    loop, cams, _ = manual_loop()
+    t = time.monotonic() - 0.1
+    fr = frame("right", t, 0)
+    lefts = [frame("left", t + 0.01 * i, i + 1) for i in range(PREBUILT + 3)]
+    for f in lefts:
+        deliver(loop, cams, left=f, right=fr)
+        assert loop.prebuild() is not None
+    assert len(loop._prebuilt) == PREBUILT
+    assert [e.frames[0] for e in loop._prebuilt.values()] == lefts[-PREBUILT:]
+
+
+@pytest.mark.parametrize(
+    "delay, wait, waits", [(0.02, 0.2, True), (0.2, 0.02, False), (0.02, 0, False)]
+)
+def test_a_tick_waits_for_a_prebuild_in_progress_up_to_its_bound(delay, wait, waits):
+    builder = CountingBuilder(delay)
+    loop, cams, sink = manual_loop(builder, prebuild_wait_s=wait)
+    t = time.monotonic() - 0.01
+    deliver(loop, cams, left=frame("left", t, 1), right=frame("right", t, 2))
+    th = threading.Thread(target=loop.prebuild, name="sensor-poller")
+    th.start()
+    while not loop._prebuilt:  # claimed: the build is under way
+        time.sleep(0.0005)
+    begin = time.monotonic()
+    rec, cloud, frames = tick(loop, sink)
+    took = time.monotonic() - begin
+    th.join()
+    assert rec.cloud_prebuilt == waits
+    assert builder.threads == ["sensor-poller"] + ([] if waits else ["MainThread"])
+    if not waits:
+        assert took >= wait  # gave up after the bound, then built
+    assert np.array_equal(cloud, fresh_cloud(frames))
+
+
+@pytest.mark.parametrize("prebuild", [True, False])
+def test_a_dry_run_acts_on_prebuilt_clouds_identical_to_its_own(prebuild):
+    loop, builder, sink = stream_loop(CloudSource(), 14, prebuild_cloud=prebuild)
+    result = loop.run()
+    assert len(result.records) == 14
+    sent = [(r, c, f) for r, c, f in sink.records if r.sent is not None]
+    assert len(sent) >= 10  # (a loaded machine may hold for a late frame now and then)
+    prebuilt = [r.cloud_prebuilt for r, _, _ in sent]
+    if prebuild:
+        # Ticks found their cloud built (on an idle machine nearly all: the benchmark's share;
+        # a loaded one delays the polling thread past the tick's short wait now and then).
+        assert any(prebuilt), prebuilt
+        assert "sensor-poller" in builder.threads
+    else:
+        assert not any(prebuilt) and "sensor-poller" not in builder.threads
+    for r, cloud, frames in sent:  # the cloud of its frames, and the action on that cloud
+        want = fresh_cloud(frames)
+        assert np.array_equal(cloud, want)
+        assert np.array_equal(r.policy_action, want[:22, 0])
+    assert not loop._prebuilt  # released at the end
+
+
+def test_an_open_loop_source_never_uses_prebuilt_clouds():
+    loop, builder, _ = stream_loop(BlindSource(), 8)
+    result = loop.run()
+    assert len(result.records) == 8 and not any(r.cloud_prebuilt for r in result.records)
+    assert builder.threads and set(builder.threads) == {"MainThread"}  # built for the record
+
+
+def test_timing_reports_the_share_of_prebuilt_clouds():
+    from pipeline.deploy.loop import TickRecord
+    from pipeline.deploy.recorder import format_timing, timing_stats
+
+    records = []
+    for i in range(8):
+        rec = TickRecord(index=i, deadline=0.1 * i, start=0.1 * i, skipped=0)
+        rec.frame_stamps, rec.frame_received = {"a": rec.start - 0.03}, {"a": rec.start - 0.01}
+        rec.observed, rec.decided, rec.sent = (
+            rec.start + 0.002,
+            rec.start + 0.004,
+            rec.start + 0.005,
+        )
+        rec.cloud_prebuilt = i % 4 != 0
+        records.append(rec)
+    s = timing_stats(records, 10.0)
+    assert s["cloud_prebuilt_share"] == pytest.approx(0.75)
+    assert "cloud prebuilt in 75% of ticks" in format_timing(s)
+    assert timing_stats(records[:0], 10.0)["cloud_prebuilt_share"] is None
+
+
+def test_while_ticking_only_the_set_the_next_tick_takes_is_prebuilt():
+    """A frame delivered more than one frame interval before the next tick will be replaced
+    before it (no build); the newest frames of both cameras delivered within one are built."""
+    loop, cams, _ = manual_loop()
+
+    class NextTick:
+        next_deadline = 0.0
+
+    loop._sched = NextTick()
+    now = time.monotonic()
+    for k, stamp in enumerate((now - 0.060, now - 0.030)):  # 30 ms apart: the frame interval
+        deliver(loop, cams, left=frame("left", stamp, k), right=frame("right", stamp, 10 + k))
+    NextTick.next_deadline = now + 0.100  # delivered 100 ms before the tick: not its set
+    assert loop.prebuild() is None and not loop._prebuilt
+    NextTick.next_deadline = now + 0.010  # within one interval, stamped before the tick
+    assert loop.prebuild() is not None and len(loop._prebuilt) == 1
+    NextTick.next_deadline = now - 0.040  # a tick before the newest frames' stamps
+    loop._prebuilt.clear()
+    assert loop.prebuild() is None
