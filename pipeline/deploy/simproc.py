@@ -100,6 +100,8 @@ def _child_main(
 
 
 NO_REPLY = ("write", "resume")  # requests the parent does not wait for
+# How long a joint read retries while the child is mid-write before calling it hung.
+_READ_TIMEOUT_S = 1.0
 
 
 class _Server:
@@ -457,15 +459,25 @@ class RemoteSimRig:
     def _shared_reading(self, robot: int) -> JointState:
         s = self._state
         base = 1 + robot * (1 + JOINT_DIM)
-        for _ in range(10_000):
+        # The writer's odd window is a few stores, but its thread can lose the child's
+        # interpreter lock inside it to a camera render that keeps it for tens of ms: the
+        # retry budget is time, not a count (10,000 bare retries ran out in 20 ms).
+        deadline = time.monotonic() + _READ_TIMEOUT_S
+        while True:
             seq = s[0]
             if seq % 2 == 0:
                 stamp = float(s[base])
                 q = s[base + 1 : base + 1 + JOINT_DIM].copy()
                 if s[0] == seq:
                     return JointState(q, stamp)
-            time.sleep(0)
-        raise RigProcessError("the rig's joint readings stayed mid-update (its process hung?)")
+            if time.monotonic() > deadline:
+                break
+            time.sleep(0.0001)
+        alive = self._proc is not None and self._proc.is_alive()
+        raise RigProcessError(
+            f"the rig's joint readings stayed mid-update for {_READ_TIMEOUT_S:.1f} s "
+            + ("(its process is alive but hung)" if alive else "(its process has exited)")
+        )
 
     def outcome(self) -> EpisodeOutcome:
         """The episode so far (the child's `SimRig.outcome()`)."""

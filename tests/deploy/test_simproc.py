@@ -84,3 +84,31 @@ def test_a_rig_process_that_fails_to_start_says_why():
     with pytest.raises(RigProcessError, match="no_such_task"):
         rig.start()
     assert rig._proc is None
+
+
+def test_a_joint_read_waits_out_a_long_write_and_names_a_stuck_one():
+    import threading
+
+    rig = RemoteSimRig("singulation", SimRigConfig(camera_noise=False))  # not started
+    s = rig._state
+    s[1], s[2] = 12.5, 0.25  # robot 0: stamp, first joint
+    # A write whose odd window lasts 100 ms (its thread lost the child's interpreter lock to
+    # a render): the read waits for it and returns the new values, not a torn mix.
+    s[0] = 1.0
+
+    def finish():
+        time.sleep(0.1)
+        s[2] = 0.5
+        s[0] = 2.0
+
+    writer = threading.Thread(target=finish)
+    writer.start()
+    r = rig._shared_reading(0)
+    writer.join()
+    assert r.timestamp == 12.5 and r.positions[0] == 0.5
+    # A write that never ends: a clear error after the timeout, saying the process is gone.
+    s[0] = 3.0
+    begin = time.monotonic()
+    with pytest.raises(RigProcessError, match=r"mid-update.*exited"):
+        rig._shared_reading(0)
+    assert 0.9 < time.monotonic() - begin < 3.0
