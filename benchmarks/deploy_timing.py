@@ -14,8 +14,9 @@ own process as in the dry run (`--variants default,in_process_rig` compares the 
 The loop's phase lock (default) ticks just after the slowest delivery; `--variants
 default,free_phase` compares it with a free-running phase (which adds up to one 33 ms frame
 period of waiting): see `floor`. The fused cloud is built in the polling thread when its frames
-arrive (`--variants default,no_prebuild` builds it in the tick); the printout gives the share
-of ticks that found it built.
+arrive, which wakes it (`--variants default,no_prebuild` builds it in the tick, `poll_only`
+polls every 5 ms without the cameras' wake-up); the printout gives the share of ticks that
+found it built.
 """
 
 from __future__ import annotations
@@ -76,6 +77,8 @@ VARIANTS = {
     # A tick whose prebuild is still in progress: builds at once / waits up to a period for it.
     "prebuild_no_wait": {"prebuild_wait_s": 0.0},
     "prebuild_wait_period": {"prebuild_wait_s": 0.1},
+    # The polling thread polls every 1 / poll_hz only, not also when a camera announces a frame.
+    "poll_only": {"wake_on_frame": False},
     # The student's per-frame encoder as torch's module, not the in-memory ONNX graph.
     "torch_encoder": {"deploy": {"encoder": "torch"}},
     # Both: the loop as it was before issue 21's last changes.
@@ -84,6 +87,7 @@ VARIANTS = {
         "deploy": {"encoder": "torch"},
         "prepare_frames": False,
         "prebuild_cloud": False,
+        "wake_on_frame": False,
     },
 }
 

@@ -479,6 +479,7 @@ class RealSenseCamera(Camera):
             self._latest = Frame(
                 depth=metres, timestamp=self._stamp(depth), camera=self.name, rgb=rgb
             )
+            self._announce()
 
     def stop(self) -> None:
         """Stop the thread and the stream (idempotent)."""

@@ -136,7 +136,14 @@ class SensorPoller:
         self.period = 1.0 / rate_hz
         self.errors: dict[str, str] = {}
         self._stop = threading.Event()
+        self._wake = threading.Event()
         self._thread: threading.Thread | None = None
+
+    def wake(self) -> None:
+        """Poll now rather than at the next period (a camera's new frame: `Camera.subscribe`),
+        so a frame is prepared, and the cloud prebuilt, when it arrives, not up to one poll
+        period later."""
+        self._wake.set()
 
     def poll_once(self) -> list[str]:
         """Read every source once; returns the names of the buffers that got a new sample."""
@@ -155,7 +162,11 @@ class SensorPoller:
         return new
 
     def _run(self) -> None:
-        while not self._stop.wait(self.period):
+        while True:
+            self._wake.wait(self.period)
+            self._wake.clear()
+            if self._stop.is_set():
+                return
             new = self.poll_once()
             if new and self.after_poll is not None:
                 with contextlib.suppress(Exception):
@@ -170,6 +181,7 @@ class SensorPoller:
     def stop(self) -> None:
         """Stop the thread (idempotent)."""
         self._stop.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
@@ -429,6 +441,10 @@ class LoopTuning:
     # not in the tick that uses it: 0.4-0.8 ms less work per tick with two cameras (a frame
     # that arrives in the tick's own poll is still done there).
     prepare_frames: bool = True
+    # The polling thread polls as soon as a camera announces a frame (`Camera.subscribe`),
+    # not only every 1 / poll_hz: a frame is prepared, and the cloud prebuilt, on arrival
+    # instead of up to one poll period (5 ms) later; cameras that do not announce are polled.
+    wake_on_frame: bool = True
     # Build the fused cloud (fuse, voxel means, farthest point sampling: most of the
     # observation phase) in the polling thread when a frame completes the set the next tick
     # will most likely take: the newest frame of every camera, stamped before that tick,
@@ -751,8 +767,11 @@ class ControlLoop:
         """Warm up, tick, then hold the robot and close the recording, whatever happened."""
         cfg = self.cfg
         records: list[TickRecord] = []
+        wake = self.poller.wake if cfg.tuning.wake_on_frame else None
         try:
             self.poller.start()  # before realtime_settings: threads inherit the policy
+            for cam in self.cameras if wake is not None else ():
+                cam.subscribe(wake)
             with realtime_settings(cfg.tuning):
                 self._warm_up()
                 self.history.reset()
@@ -797,6 +816,8 @@ class ControlLoop:
             try:
                 self.robot.hold()
             finally:
+                for cam in self.cameras if wake is not None else ():
+                    cam.unsubscribe(wake)
                 self.poller.stop()
                 with self._prebuilt_lock:
                     self._prebuilt.clear()  # (the frames they hold)

@@ -900,6 +900,7 @@ class SimRigCamera(Camera):
                 self.frames_delivered += 1
                 if self.on_deliver is not None:
                     self.on_deliver(self._latest)
+                self._announce()
             if now >= next_capture:
                 frame = self.capture()
                 # Frames arrive in capture order (one USB stream): none overtakes another.

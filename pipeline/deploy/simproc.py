@@ -247,6 +247,7 @@ class RemoteCamera(Camera):
                 return
             self._latest = frame
             self.frames_received += 1
+            self._announce()
 
     def join(self, timeout: float) -> None:
         if self._thread is not None:

@@ -7,11 +7,12 @@ ROS 1 or ROS 2 bag recorded from the real D435s. Both feed the same `PointCloudB
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import math
 from abc import ABC, abstractmethod
 from collections import deque
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -85,6 +86,24 @@ class Camera(ABC):
     @abstractmethod
     def latest(self) -> Frame | None:
         """The newest frame, or None if there is none (yet, or any more)."""
+
+    def subscribe(self, listener: Callable[[], None]) -> None:
+        """Call `listener()` (from the camera's thread, so briefly) whenever a new frame is
+        ready; a consumer that polls `latest()` then need not wait for its next poll. A camera
+        that does not announce its frames is only polled."""
+        self.__dict__.setdefault("_listeners", []).append(listener)
+
+    def unsubscribe(self, listener: Callable[[], None]) -> None:
+        """Stop calling `listener` (one that was never subscribed: nothing happens)."""
+        listeners = self.__dict__.get("_listeners", [])
+        if listener in listeners:
+            listeners.remove(listener)
+
+    def _announce(self) -> None:
+        """A new frame is ready: tell the listeners (their errors are theirs)."""
+        for listener in self.__dict__.get("_listeners", ()):
+            with contextlib.suppress(Exception):
+                listener()
 
 
 # ----- depth noise --------------------------------------------------------------------------

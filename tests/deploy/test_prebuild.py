@@ -290,6 +290,37 @@ def test_a_dry_run_acts_on_prebuilt_clouds_identical_to_its_own(prebuild):
     assert not loop._prebuilt  # released at the end
 
 
+def test_a_run_listens_to_its_cameras_only_while_it_runs():
+    cams = [AnnouncingCamera("left"), AnnouncingCamera("right")]
+    cfg = LoopConfig(rate_hz=20.0, max_steps=2, tuning=LoopTuning(phase_lock=False))
+    loop = ControlLoop(cfg, FakeRobot(), cams, BlindSource(), make_builder(), mask)
+    during: list[int] = []
+    loop.source.reset = lambda: during.append(len(cams[0].__dict__["_listeners"]))
+    stop = threading.Event()
+
+    def stream() -> None:  # fresh frames every 20 ms, announced
+        k = 0
+        while not stop.wait(0.02):
+            for c in cams:
+                c.deliver(frame(c.name, time.monotonic(), k % 7))
+            k += 1
+
+    feeder = threading.Thread(target=stream, daemon=True)
+    feeder.start()
+    try:
+        loop.run()
+        assert during == [1]  # the poller's wake-up, while it ran
+        assert all(not c.__dict__["_listeners"] for c in cams)  # and gone after
+        off = LoopConfig(
+            rate_hz=20.0, max_steps=2, tuning=LoopTuning(phase_lock=False, wake_on_frame=False)
+        )
+        ControlLoop(off, FakeRobot(), cams, BlindSource(), make_builder(), mask).run()
+        assert all(not c.__dict__.get("_listeners") for c in cams)
+    finally:
+        stop.set()
+        feeder.join()
+
+
 def test_an_open_loop_source_never_uses_prebuilt_clouds():
     loop, builder, _ = stream_loop(BlindSource(), 8)
     result = loop.run()
@@ -337,3 +368,59 @@ def test_while_ticking_only_the_set_the_next_tick_takes_is_prebuilt():
     NextTick.next_deadline = now - 0.040  # a tick before the newest frames' stamps
     loop._prebuilt.clear()
     assert loop.prebuild() is None
+
+
+class AnnouncingCamera(ManualCamera):
+    """Tells its listeners when the test delivers a frame, as the rig's cameras do."""
+
+    def deliver(self, f: Frame) -> None:
+        self.frame = f
+        self._announce()
+
+
+def test_a_camera_that_announces_a_frame_wakes_the_poller_at_once():
+    from pipeline.deploy.loop import SensorBuffer, SensorPoller, camera_source
+
+    cam = AnnouncingCamera("left")
+    buf: SensorBuffer[Frame] = SensorBuffer("left", 4)
+    seen: list[float] = []
+    poller = SensorPoller(
+        [(buf, camera_source(cam))],
+        rate_hz=0.5,  # a poll every 2 s: only the wake-up can be quick
+        after_poll=lambda names: seen.append(time.monotonic()),
+    )
+    cam.subscribe(poller.wake)
+    poller.start()
+    try:
+        time.sleep(0.05)
+        sent = time.monotonic()
+        cam.deliver(frame("left", sent, 0))
+        deadline = time.monotonic() + 1.5
+        while not seen and time.monotonic() < deadline:
+            time.sleep(0.002)
+        assert seen and seen[0] - sent < 0.5  # woken, not the 2 s poll
+        assert buf.latest() is not None and buf.latest().value is cam.frame
+        # Unsubscribed, a delivery waits for the next poll.
+        cam.unsubscribe(poller.wake)
+        cam.unsubscribe(poller.wake)  # twice: nothing happens
+        n = len(seen)
+        cam.deliver(frame("left", time.monotonic(), 1))
+        time.sleep(0.3)
+        assert len(seen) == n
+    finally:
+        begin = time.monotonic()
+        poller.stop()
+        assert time.monotonic() - begin < 1.0  # stop wakes the thread too
+
+
+def test_a_listener_that_fails_does_not_stop_a_cameras_delivery():
+    cam = AnnouncingCamera("left")
+    calls: list[int] = []
+
+    def broken() -> None:
+        raise RuntimeError("listener bug")
+
+    cam.subscribe(broken)
+    cam.subscribe(lambda: calls.append(1))
+    cam.deliver(frame("left", 0.0, 0))
+    assert calls == [1] and cam.latest() is cam.frame
