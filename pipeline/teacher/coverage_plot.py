@@ -68,7 +68,8 @@ def plot_coverage(
                 set_lim(mid[axis] - span, mid[axis] + span)
             ax.set_axis_off()
             total = int(counts[s, f].sum())
-            ax.set_title(f"cluster {s}, {names[f]}: {total:,} contacts", fontsize=8)
+            # Two short lines: four fingers' titles side by side must not run into each other.
+            ax.set_title(f"cluster {s}, {names[f]}\n{total:,} contacts", fontsize=8)
     sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
     fig.colorbar(sm, ax=fig.axes, shrink=0.5, label="contacts in the region (grey: none)")
     ax = fig.add_subplot(grid[-1, : max(n_f, 2) // 2])
@@ -88,7 +89,7 @@ def plot_coverage(
             [r[key] for r in records if key in r],
             label=names[f],
         )
-    ax.set(xlabel="environment steps", ylabel="share of steps in contact", title="contact rate")
+    ax.set(xlabel="environment steps", ylabel="share of steps", title="contact rate per finger")
     ax.legend(fontsize=7)
     fig.suptitle(title)
     path = Path(path)
