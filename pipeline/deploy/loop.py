@@ -662,6 +662,7 @@ class ControlLoop:
         self._prebuilds = cfg.tuning.prebuild_cloud and source.needs_observation
         self._prebuilt: dict[tuple[int, ...], _Prebuild] = {}
         self._prebuilt_lock = threading.Lock()
+        self._prebuild_failed = False  # an unexpected prebuild error was logged
         self._sched: TickScheduler | None = None  # while the loop ticks (not while it locks)
 
     def _mask_of(self, frame: Frame) -> np.ndarray:
@@ -671,6 +672,9 @@ class ControlLoop:
             return got[1]
         mask = self.mask(frame)
         with self._masks_lock:
+            got = self._masks.get(id(frame))
+            if got is not None and got[0] is frame:
+                return got[1]  # another thread made it meanwhile: one mask per frame
             self._masks[id(frame)] = (frame, mask)
             while len(self._masks) > 2 * len(self.cameras) + 2:
                 del self._masks[next(iter(self._masks))]
@@ -686,8 +690,9 @@ class ControlLoop:
     def _polled(self, names: list[str]) -> None:
         """The polling thread found new samples (and prepared them): a new frame makes a new
         set of the newest frames, whose cloud is built now."""
-        if self._sched is not None and any(n in self.frames for n in names):
-            self.prebuild()
+        sched = self._sched  # read once: `run` clears it as it ends
+        if sched is not None and any(n in self.frames for n in names):
+            self._prebuild(sched)
 
     def prebuild(self) -> BuiltCloud | None:
         """Build the fused cloud of the newest frame of every camera, if each is younger than
@@ -695,9 +700,11 @@ class ControlLoop:
         the next tick will most likely take (`_for_tick`), and keep it for the tick that takes
         exactly these frames. Returns it; None when there is no such set, or when the build
         failed (an empty cloud: the tick taking these frames builds them and meets the error)."""
+        return self._prebuild(self._sched)
+
+    def _prebuild(self, sched: TickScheduler | None) -> BuiltCloud | None:
         if not self._prebuilds:
             return None
-        sched = self._sched
         deadline = None if sched is None else sched.next_deadline
         now = time.monotonic()
         newest = []
@@ -718,9 +725,15 @@ class ControlLoop:
             while len(self._prebuilt) > PREBUILT:
                 del self._prebuilt[next(iter(self._prebuilt))]
         try:
-            with contextlib.suppress(Exception):
-                entry.masks = tuple(self._mask_of(f) for f in frames)
-                entry.cloud = self.builder.build(list(frames), list(entry.masks))
+            entry.masks = tuple(self._mask_of(f) for f in frames)
+            entry.cloud = self.builder.build(list(frames), list(entry.masks))
+        except EmptyPointCloudError:
+            pass  # expected now and then: the tick taking these frames meets it and holds
+        except Exception as e:  # a bug on this path: said once, the ticks build for themselves
+            if not self._prebuild_failed:
+                self._prebuild_failed = True
+                self.log(f"prebuilding the cloud failed ({type(e).__name__}: {e}); "
+                         "the ticks build it themselves")  # fmt: skip
         finally:
             entry.done.set()
         return entry.cloud

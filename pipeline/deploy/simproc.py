@@ -63,10 +63,18 @@ class RigProcessError(RuntimeError):
     """The simulated rig's process failed (its error and traceback are in the message)."""
 
 
-# Shared joint readings: [sequence, then per robot: stamp, 23 positions]. The child bumps the
-# sequence to odd before writing and to even after; a reader retries while it is odd or moved.
+# Shared joint readings, double-buffered: [sequence, slot 0, slot 1], a slot holding per robot
+# its stamp and 23 positions. The child writes the slot the sequence does not point at, then
+# advances the sequence (one store): a reading is always whole in the slot `sequence % 2`, so a
+# reader never waits for a writer (whose thread may lose the child's interpreter lock to a
+# render for tens of ms in the middle of a write). A reader retries only when the sequence
+# moved by 2 or more while it copied (the slot it read was rewritten meanwhile).
+def _slot_size(robots: int) -> int:
+    return robots * (1 + JOINT_DIM)
+
+
 def _state_size(robots: int) -> int:
-    return 1 + robots * (1 + JOINT_DIM)
+    return 1 + 2 * _slot_size(robots)
 
 
 # ----- the child ------------------------------------------------------------------------------
@@ -100,8 +108,6 @@ def _child_main(
 
 
 NO_REPLY = ("write", "resume")  # requests the parent does not wait for
-# How long a joint read retries while the child is mid-write before calling it hung.
-_READ_TIMEOUT_S = 1.0
 
 
 class _Server:
@@ -133,12 +139,15 @@ class _Server:
         rig, s = self.rig, self.state
         with rig.lock:
             readings = [d.read() for d in self.drivers]
-            s[0] += 1  # odd: being written
+            seq = int(s[0])
+            size = _slot_size(len(readings))
+            j = (seq + 1) % 2  # the slot readers are not taking
+            slot = s[1 + j * size : 1 + (j + 1) * size]
             for k, r in enumerate(readings):
-                base = 1 + k * (1 + JOINT_DIM)
-                s[base] = r.timestamp
-                s[base + 1 : base + 1 + JOINT_DIM] = r.positions
-            s[0] += 1
+                base = k * (1 + JOINT_DIM)
+                slot[base] = r.timestamp
+                slot[base + 1 : base + 1 + JOINT_DIM] = r.positions
+            s[0] = seq + 1  # published: readers now take this slot
 
     def serve(self, priority: int | None) -> None:
         rig = self.rig
@@ -459,25 +468,20 @@ class RemoteSimRig:
 
     def _shared_reading(self, robot: int) -> JointState:
         s = self._state
-        base = 1 + robot * (1 + JOINT_DIM)
-        # The writer's odd window is a few stores, but its thread can lose the child's
-        # interpreter lock inside it to a camera render that keeps it for tens of ms: the
-        # retry budget is time, not a count (10,000 bare retries ran out in 20 ms).
-        deadline = time.monotonic() + _READ_TIMEOUT_S
-        while True:
-            seq = s[0]
-            if seq % 2 == 0:
-                stamp = float(s[base])
-                q = s[base + 1 : base + 1 + JOINT_DIM].copy()
-                if s[0] == seq:
-                    return JointState(q, stamp)
-            if time.monotonic() > deadline:
-                break
-            time.sleep(0.0001)
+        size = _slot_size(self.num_robots)
+        for _ in range(1000):
+            seq = int(s[0])
+            base = 1 + (seq % 2) * size + robot * (1 + JOINT_DIM)
+            stamp = float(s[base])
+            q = s[base + 1 : base + 1 + JOINT_DIM].copy()
+            if int(s[0]) == seq:  # no publish meanwhile: the slot was not being rewritten
+                return JointState(q, stamp)
+            time.sleep(0)
+        # A publish in every one of a thousand copies of microseconds: not a rig that works.
         alive = self._proc is not None and self._proc.is_alive()
         raise RigProcessError(
-            f"the rig's joint readings stayed mid-update for {_READ_TIMEOUT_S:.1f} s "
-            + ("(its process is alive but hung)" if alive else "(its process has exited)")
+            "the rig's joint readings changed during every read "
+            + ("(its process is alive: its publishing runs wild)" if alive else "(no process)")
         )
 
     def outcome(self) -> EpisodeOutcome:

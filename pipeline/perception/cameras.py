@@ -91,13 +91,15 @@ class Camera(ABC):
         """Call `listener()` (from the camera's thread, so briefly) whenever a new frame is
         ready; a consumer that polls `latest()` then need not wait for its next poll. A camera
         that does not announce its frames is only polled."""
-        self.__dict__.setdefault("_listeners", []).append(listener)
+        # Copied on change: a camera thread announcing meanwhile walks the old tuple whole.
+        self._listeners = (*self.__dict__.get("_listeners", ()), listener)
 
     def unsubscribe(self, listener: Callable[[], None]) -> None:
         """Stop calling `listener` (one that was never subscribed: nothing happens)."""
-        listeners = self.__dict__.get("_listeners", [])
+        listeners = list(self.__dict__.get("_listeners", ()))
         if listener in listeners:
             listeners.remove(listener)
+            self._listeners = tuple(listeners)
 
     def _announce(self) -> None:
         """A new frame is ready: tell the listeners (their errors are theirs)."""

@@ -262,7 +262,8 @@ def test_a_tick_waits_for_a_prebuild_in_progress_up_to_its_bound(delay, wait, wa
     took = time.monotonic() - begin
     th.join()
     assert rec.cloud_prebuilt == waits
-    assert builder.threads == ["sensor-poller"] + ([] if waits else ["MainThread"])
+    # (as a multiset: with no wait the tick may start its own build before the poller's)
+    assert sorted(builder.threads) == sorted(["sensor-poller"] + ([] if waits else ["MainThread"]))
     if not waits:
         assert took >= wait  # gave up after the bound, then built
     assert np.array_equal(cloud, fresh_cloud(frames))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import pipeline  # noqa: F401  (first: sets OpenMP env vars before anything loads torch)
 
 # isort: split
+import contextlib
 import os
 import signal
 import time
@@ -86,29 +87,37 @@ def test_a_rig_process_that_fails_to_start_says_why():
     assert rig._proc is None
 
 
-def test_a_joint_read_waits_out_a_long_write_and_names_a_stuck_one():
-    import threading
+def test_a_joint_read_never_waits_for_a_write_in_progress():
+    from pipeline.deploy.simproc import JOINT_DIM, _Server
 
     rig = RemoteSimRig("singulation", SimRigConfig(camera_noise=False))  # not started
-    s = rig._state
-    s[1], s[2] = 12.5, 0.25  # robot 0: stamp, first joint
-    # A write whose odd window lasts 100 ms (its thread lost the child's interpreter lock to
-    # a render): the read waits for it and returns the new values, not a torn mix.
-    s[0] = 1.0
+    readings = [np.full(JOINT_DIM, 0.25)]
 
-    def finish():
-        time.sleep(0.1)
-        s[2] = 0.5
-        s[0] = 2.0
+    class Driver:
+        def read(self):
+            return type("R", (), {"timestamp": 12.5, "positions": readings[0]})()
 
-    writer = threading.Thread(target=finish)
-    writer.start()
+    server = _Server.__new__(_Server)  # the child's publisher on this process's shared memory
+    server.rig = type("Rig", (), {"lock": contextlib.nullcontext()})()
+    server.state = rig._state
+    server.drivers = [Driver()]
+    server.publish()
     r = rig._shared_reading(0)
-    writer.join()
-    assert r.timestamp == 12.5 and r.positions[0] == 0.5
-    # A write that never ends: a clear error after the timeout, saying the process is gone.
-    s[0] = 3.0
+    assert r.timestamp == 12.5 and (r.positions == 0.25).all()
+    # A writer stalled half-way through its next write (its thread lost the interpreter lock
+    # to a render): the reader takes the last whole reading at once, not a torn mix.
+    size = JOINT_DIM + 1
+    seq = int(rig._state[0])
+    other = rig._state[1 + ((seq + 1) % 2) * size :][:size]
+    other[0], other[1] = 99.0, 7.0  # half of a new reading, not published
     begin = time.monotonic()
-    with pytest.raises(RigProcessError, match=r"mid-update.*exited"):
-        rig._shared_reading(0)
-    assert 0.9 < time.monotonic() - begin < 3.0
+    r = rig._shared_reading(0)
+    assert time.monotonic() - begin < 0.01
+    assert r.timestamp == 12.5 and (r.positions == 0.25).all()
+    # Published: the next read has the new reading, whole.
+    readings[0] = np.full(JOINT_DIM, 0.5)
+    server.publish()
+    r = rig._shared_reading(0)
+    assert (r.positions == 0.5).all() and int(rig._state[0]) == seq + 1
+    server.publish()  # and back in the first slot
+    assert (rig._shared_reading(0).positions == 0.5).all()
