@@ -425,3 +425,24 @@ def test_a_listener_that_fails_does_not_stop_a_cameras_delivery():
     cam.subscribe(lambda: calls.append(1))
     cam.deliver(frame("left", 0.0, 0))
     assert calls == [1] and cam.latest() is cam.frame
+
+
+def test_an_unexpected_prebuild_error_is_said_once_and_the_tick_builds():
+    class PollerBug(CountingBuilder):
+        def build(self, frames, masks=None):
+            if threading.current_thread() is not threading.main_thread():
+                raise TypeError("a bug on the prebuild path")
+            return super().build(frames, masks)
+
+    logged: list[str] = []
+    loop, cams, sink = manual_loop(PollerBug())
+    loop.log = logged.append
+    for k in range(2):
+        t = time.monotonic() - 0.01
+        deliver(loop, cams, left=frame("left", t, 10 + k), right=frame("right", t, 20 + k))
+        th = threading.Thread(target=loop.prebuild, name="sensor-poller")
+        th.start()
+        th.join()
+        rec, cloud, frames = tick(loop, sink, k)
+        assert not rec.cloud_prebuilt and np.array_equal(cloud, fresh_cloud(frames))
+    assert len(logged) == 1 and "TypeError: a bug on the prebuild path" in logged[0]
