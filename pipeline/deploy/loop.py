@@ -90,6 +90,12 @@ class SensorBuffer[T]:
                 del self._stamps[0], self._samples[0]
             return True
 
+    def holds(self, timestamp: float) -> bool:
+        """Whether a sample with this timestamp is held."""
+        with self._lock:
+            i = bisect.bisect_left(self._stamps, timestamp)
+            return i < len(self._stamps) and self._stamps[i] == timestamp
+
     def newest_before(self, t: float) -> Sample[T] | None:
         """The newest sample with timestamp <= t, or None."""
         with self._lock:
@@ -123,8 +129,9 @@ class SensorPoller:
         on_new: Callable[[str, Any], None] | None = None,
         after_poll: Callable[[list[str]], None] | None = None,
     ):
-        """on_new(buffer name, value): called with each new sample, by whichever thread
-        polls (the loop prepares a frame's view there); after_poll(buffer names): called in
+        """on_new(buffer name, value): called with each new sample before it enters its
+        buffer, by whichever thread polls (the loop prepares a frame's view there, so a tick
+        never takes a frame not yet prepared); after_poll(buffer names): called in
         the polling thread only, after one of its own polls found new samples and their
         on_new calls (the loop builds the newest frames' cloud there). Errors of both are
         ignored (the tick that uses the sample meets them again)."""
@@ -154,11 +161,16 @@ class SensorPoller:
             except Exception as e:  # a driver error must not kill the loop: it goes stale
                 self.errors[buf.name] = f"{type(e).__name__}: {e}"
                 continue
-            if got is not None and buf.push(got[0], got[1]):
+            if got is None:
+                continue
+            received = time.monotonic()
+            # A new sample is prepared before it enters its buffer: a tick can take a frame only
+            # once it is prepared (else a tick polling at that moment built it unprepared).
+            if self.on_new is not None and not buf.holds(got[0]):
+                with contextlib.suppress(Exception):
+                    self.on_new(buf.name, got[1])
+            if buf.push(got[0], got[1], received):
                 new.append(buf.name)
-                if self.on_new is not None:
-                    with contextlib.suppress(Exception):
-                        self.on_new(buf.name, got[1])
         return new
 
     def _run(self) -> None:
