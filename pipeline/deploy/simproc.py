@@ -68,7 +68,7 @@ class RigProcessError(RuntimeError):
 # advances the sequence (one store): a reading is always whole in the slot `sequence % 2`, so a
 # reader never waits for a writer (whose thread may lose the child's interpreter lock to a
 # render for tens of ms in the middle of a write). A reader retries only when the sequence
-# moved by 2 or more while it copied (the slot it read was rewritten meanwhile).
+# moved while it copied (the next write, to the slot it read, may have begun).
 def _slot_size(robots: int) -> int:
     return robots * (1 + JOINT_DIM)
 
