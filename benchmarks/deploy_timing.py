@@ -62,6 +62,9 @@ def student_path(arg: str | None, tmp: Path) -> tuple[Path, str]:
 VARIANTS = {
     "default": {},  # SCHED_FIFO priority 10 for the tick thread where permitted
     "normal_sched": {"realtime_priority": None},  # the tick thread scheduled like the rest
+    "poller_normal": {"poller_priority": None},  # the polling thread scheduled like the rest
+    # The polling thread at normal priority and ticks waiting 3 ms for a prebuild (as before).
+    "prebuild_before": {"poller_priority": None, "prebuild_wait_s": 0.003},
     "py_switch": {"switch_interval_s": 0.005},  # Python's default GIL hand-off interval
     "no_spin": {"spin_s": 0.0},  # sleep only, no busy-wait before the deadline
     "free_phase": {"phase_lock": False},  # ticks at a random phase of the camera stream
@@ -76,6 +79,7 @@ VARIANTS = {
     "no_prebuild": {"prebuild_cloud": False},
     # A tick whose prebuild is still in progress: builds at once / waits up to a period for it.
     "prebuild_no_wait": {"prebuild_wait_s": 0.0},
+    "prebuild_wait_3ms": {"prebuild_wait_s": 0.003},  # the default before the poller's priority
     "prebuild_wait_period": {"prebuild_wait_s": 0.1},
     # The polling thread polls every 1 / poll_hz only, not also when a camera announces a frame.
     "poll_only": {"wake_on_frame": False},
@@ -90,6 +94,10 @@ VARIANTS = {
         "wake_on_frame": False,
     },
 }
+
+
+def _f(v: float | None) -> str:
+    return "-" if v is None else f"{v:.1f}"
 
 
 def run(seconds: float, student: Path, tmp: Path, key: str, args: argparse.Namespace) -> dict:
@@ -194,6 +202,13 @@ def main() -> None:
                 f"{s['decide_p50_ms']:.1f} / {s['decide_p99_ms']:.1f}, send (controller, "
                 f"safety) {s['send_p50_ms']:.1f} / {s['send_p99_ms']:.1f} ms | cloud prebuilt "
                 f"in {100 * s['cloud_prebuilt_share']:.0f}% of ticks"
+            )
+            misses = ", ".join(f"{k} {v}" for k, v in sorted(s["prebuild_misses"].items()))
+            print(
+                f"  {'':12s} loop work p50 / p99 of ticks with a prebuilt cloud "
+                f"{_f(s['tick_to_send_prebuilt_p50_ms'])} / {_f(s['tick_to_send_prebuilt_p99_ms'])}"
+                f", building their own {_f(s['tick_to_send_built_p50_ms'])} / "
+                f"{_f(s['tick_to_send_built_p99_ms'])} ms (why they built: {misses or '-'})"
             )
     print("  targets: " + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in met.items()))
     out = Path(args.out)

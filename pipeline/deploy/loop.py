@@ -128,18 +128,21 @@ class SensorPoller:
         rate_hz: float = 200.0,
         on_new: Callable[[str, Any], None] | None = None,
         after_poll: Callable[[list[str]], None] | None = None,
+        on_start: Callable[[], None] | None = None,
     ):
         """on_new(buffer name, value): called with each new sample before it enters its
         buffer, by whichever thread polls (the loop prepares a frame's view there, so a tick
         never takes a frame not yet prepared); after_poll(buffer names): called in
         the polling thread only, after one of its own polls found new samples and their
         on_new calls (the loop builds the newest frames' cloud there). Errors of both are
-        ignored (the tick that uses the sample meets them again)."""
+        ignored (the tick that uses the sample meets them again). on_start(): called first
+        in the polling thread (the loop sets its scheduling there)."""
         if not rate_hz > 0:
             raise ValueError(f"poll rate must be > 0, got {rate_hz}")
         self.sources = list(sources)
         self.on_new = on_new
         self.after_poll = after_poll
+        self.on_start = on_start
         self.period = 1.0 / rate_hz
         self.errors: dict[str, str] = {}
         self._stop = threading.Event()
@@ -174,6 +177,9 @@ class SensorPoller:
         return new
 
     def _run(self) -> None:
+        if self.on_start is not None:
+            with contextlib.suppress(Exception):
+                self.on_start()
         while True:
             self._wake.wait(self.period)
             self._wake.clear()
@@ -436,6 +442,12 @@ class LoopTuning:
     # against 1.6-4.6 ms, tick-to-send p99 12 ms against 16-21 ms. Needs root or
     # CAP_SYS_NICE; without them the loop warns once and runs with normal scheduling.
     realtime_priority: int | None = 10
+    # SCHED_FIFO priority of the polling thread (below the tick's), None: normal scheduling.
+    # It prepares frames and prebuilds the cloud a tick may wait for: at normal priority any
+    # other thread of the machine (the rig's physics and cameras, a training run) can delay
+    # that build past the tick. Same permissions as `realtime_priority`; without them the
+    # polling thread keeps normal scheduling (said once).
+    poller_priority: int | None = 5
     # Phase lock: put the tick grid just after the moment the first camera's frames have all
     # arrived (capture + the largest delivery delay seen while locking + margin), instead of
     # at a random phase of the 30 Hz stream. The newest frame at a tick is then as young as
@@ -468,10 +480,12 @@ class LoopTuning:
     # sources (a replay sends before it builds).
     prebuild_cloud: bool = True
     # s a tick waits for a prebuild of its frames still in progress before it builds the cloud
-    # itself (0: never waits). About one build in the tick: the polling thread runs at normal
-    # priority, and on a loaded machine (10 s dry runs, load 11) a tick that waited for it
-    # waited 7.5 ms at p50 and 24 ms at worst, where its own build took 3-3.5 ms.
-    prebuild_wait_s: float = 0.003
+    # itself (0: never waits). A build in progress has at most one build time (3-4 ms) left,
+    # so waiting for it beats starting another, which would also compete with it for the
+    # cores and the interpreter lock; the bound is about two builds, for a polling thread
+    # that is held up. (With the polling thread at normal priority on a loaded machine,
+    # 10 s dry runs at load 11, a tick that waited waited 7.5 ms at p50 and 24 ms at worst.)
+    prebuild_wait_s: float = 0.006
 
     def __post_init__(self) -> None:
         if not self.phase_lock_s > 0 or self.phase_margin_s < 0:
@@ -484,8 +498,10 @@ class LoopTuning:
             raise ValueError(f"spin_s must be >= 0, got {self.spin_s}")
         if self.prebuild_wait_s < 0:
             raise ValueError(f"prebuild_wait_s must be >= 0, got {self.prebuild_wait_s}")
-        if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:
-            raise ValueError(f"realtime_priority must be in 1..99, got {self.realtime_priority}")
+        for name in ("realtime_priority", "poller_priority"):
+            value = getattr(self, name)
+            if value is not None and not 1 <= value <= 99:
+                raise ValueError(f"{name} must be in 1..99, got {value}")
 
 
 @dataclass(frozen=True)
@@ -544,6 +560,10 @@ class TickRecord:
     limited: tuple[str, ...] = ()  # safety limits that changed the targets
     num_voxels: int | None = None  # occupied voxels of the cloud (padding below 1024)
     cloud_prebuilt: bool = False  # the cloud came built from the polling thread (prebuild)
+    # Why a tick that builds an observation built its own cloud: "none" (no prebuild of its
+    # frames: a frame that arrived in its own poll, or a set the poller did not expect), "late"
+    # (still in progress after `prebuild_wait_s`), "failed" (the prebuild raised), "off".
+    prebuild_miss: str | None = None
 
     @property
     def held(self) -> bool:
@@ -665,6 +685,7 @@ class ControlLoop:
             cfg.tuning.poll_hz,
             on_new=self._arrived,
             after_poll=self._polled,
+            on_start=self._poller_started,
         )
         # A frame's target mask, made once per frame (by frame identity; the newest few kept).
         self._masks: dict[int, tuple[Frame, np.ndarray]] = {}
@@ -691,6 +712,17 @@ class ControlLoop:
             while len(self._masks) > 2 * len(self.cameras) + 2:
                 del self._masks[next(iter(self._masks))]
         return mask
+
+    def _poller_started(self) -> None:
+        """In the polling thread as it starts: its SCHED_FIFO priority (`poller_priority`)."""
+        prio = self.cfg.tuning.poller_priority
+        if prio is None:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))  # (this thread)
+        except (AttributeError, OSError) as e:
+            self.log(f"the polling thread keeps normal scheduling ({e}; SCHED_FIFO {prio} "
+                     "needs root or CAP_SYS_NICE)")  # fmt: skip
 
     def _arrived(self, name: str, value: Any) -> None:
         """A new sample reached its buffer: a frame's mask and cropped view are made now, in
@@ -759,26 +791,28 @@ class ControlLoop:
         gap = buf.interval()
         return gap is not None and s.timestamp <= deadline and s.received > deadline - gap
 
-    def _prebuilt_for(self, frames: Sequence[Frame]) -> _Prebuild | None:
-        """The finished prebuild of exactly these frames (the same objects, in camera order),
-        waited for while the polling thread builds it (up to `prebuild_wait_s`), or None."""
+    def _prebuilt_for(self, frames: Sequence[Frame]) -> tuple[_Prebuild | None, str | None]:
+        """(the finished prebuild of exactly these frames (the same objects, in camera order),
+        waited for while the polling thread builds it (up to `prebuild_wait_s`), None) and
+        (None, why there is none: "none", "late", "failed")."""
         with self._prebuilt_lock:
             entry = self._prebuilt.get(tuple(map(id, frames)))
         if entry is None or any(a is not b for a, b in zip(entry.frames, frames, strict=True)):
-            return None
+            return None, "none"
         if not entry.done.wait(self.cfg.tuning.prebuild_wait_s):
-            return None
-        return entry if entry.cloud is not None else None
+            return None, "late"
+        return (entry, None) if entry.cloud is not None else (None, "failed")
 
     def _cloud(self, rec: TickRecord, frames: list[Frame]) -> BuiltCloud:
         """The tick's fused cloud: prebuilt from exactly these frames and masks, else built."""
         # The prebuild first: waiting for it also waits for the masks it makes.
-        entry = self._prebuilt_for(frames) if self._prebuilds else None
+        entry, miss = self._prebuilt_for(frames) if self._prebuilds else (None, "off")
         masks = [self._mask_of(f) for f in frames]
         if entry is not None and all(a is b for a, b in zip(entry.masks, masks, strict=True)):
             assert entry.cloud is not None
             rec.cloud_prebuilt = True
             return entry.cloud
+        rec.prebuild_miss = miss or "none"  # (masks remade meanwhile: a set it did not build)
         return self.builder.build(frames, masks)
 
     def request_stop(self, reason: str) -> None:

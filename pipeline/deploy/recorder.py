@@ -437,6 +437,10 @@ def timing_stats(records: Sequence[TickRecord], rate_hz: float) -> dict[str, Any
     send = _ms([r.sent - r.decided for r in closed])  # type: ignore[operator]
     # Of those ticks, the share whose cloud the polling thread had built (prebuild_cloud).
     prebuilt = sum(r.cloud_prebuilt for r in closed) / len(closed) if closed else None
+    # The others: why each built its own cloud, and the loop work of both kinds of tick.
+    misses = Counter(r.prebuild_miss for r in closed if r.prebuild_miss is not None)
+    work_prebuilt = _ms([r.sent - r.start for r in closed if r.cloud_prebuilt])  # type: ignore[operator]
+    work_built = _ms([r.sent - r.start for r in closed if not r.cloud_prebuilt])  # type: ignore[operator]
     holds = [r for r in records if r.held]
     reasons = Counter((r.hold_reason or "").split(":")[0] for r in holds)
     limited = Counter(k for r in records for k in r.limited)
@@ -474,6 +478,11 @@ def timing_stats(records: Sequence[TickRecord], rate_hz: float) -> dict[str, Any
         "send_p50_ms": _pct(send, 50),
         "send_p99_ms": _pct(send, 99),
         "cloud_prebuilt_share": prebuilt,
+        "prebuild_misses": dict(misses),
+        "tick_to_send_prebuilt_p50_ms": _pct(work_prebuilt, 50),
+        "tick_to_send_prebuilt_p99_ms": _pct(work_prebuilt, 99),
+        "tick_to_send_built_p50_ms": _pct(work_built, 50),
+        "tick_to_send_built_p99_ms": _pct(work_built, 99),
         "overruns": sum(r.overrun for r in records),
         "skipped_ticks": int(sum(r.skipped for r in records)),
         "holds": len(holds),

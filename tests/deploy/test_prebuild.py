@@ -195,12 +195,12 @@ def test_a_tick_that_took_other_frames_or_masks_builds_its_own():
     cams["left"].frame = fl2
     rec, cloud, frames = tick(loop, sink, 0)
     assert frames[0] is fl2 and frames[1] is fr1
-    assert not rec.cloud_prebuilt and len(builder.threads) == 2
+    assert not rec.cloud_prebuilt and len(builder.threads) == 2 and rec.prebuild_miss == "none"
     assert np.array_equal(cloud, fresh_cloud([fl2, fr1]))
     # Prebuilt now, that set is used ...
     assert loop.prebuild() is not None
     rec, cloud, _ = tick(loop, sink, 1)
-    assert rec.cloud_prebuilt and len(builder.threads) == 3
+    assert rec.cloud_prebuilt and len(builder.threads) == 3 and rec.prebuild_miss is None
     assert np.array_equal(cloud, fresh_cloud([fl2, fr1]))
     # ... unless the tick's masks are not the objects it was built with (a mask evicted and
     # made again): the same frames, built again.
@@ -262,6 +262,7 @@ def test_a_tick_waits_for_a_prebuild_in_progress_up_to_its_bound(delay, wait, wa
     took = time.monotonic() - begin
     th.join()
     assert rec.cloud_prebuilt == waits
+    assert rec.prebuild_miss == (None if waits else "late")
     # (as a multiset: with no wait the tick may start its own build before the poller's)
     assert sorted(builder.threads) == sorted(["sensor-poller"] + ([] if waits else ["MainThread"]))
     if not waits:
@@ -343,9 +344,15 @@ def test_timing_reports_the_share_of_prebuilt_clouds():
             rec.start + 0.005,
         )
         rec.cloud_prebuilt = i % 4 != 0
+        if not rec.cloud_prebuilt:  # a tick that builds its own cloud takes longer
+            rec.prebuild_miss = "late" if i == 0 else "none"
+            rec.sent += 0.004
         records.append(rec)
     s = timing_stats(records, 10.0)
     assert s["cloud_prebuilt_share"] == pytest.approx(0.75)
+    assert s["prebuild_misses"] == {"late": 1, "none": 1}
+    assert s["tick_to_send_prebuilt_p99_ms"] == pytest.approx(5.0)
+    assert s["tick_to_send_built_p50_ms"] == pytest.approx(9.0)
     assert "cloud prebuilt in 75% of ticks" in format_timing(s)
     assert timing_stats(records[:0], 10.0)["cloud_prebuilt_share"] is None
 
@@ -445,4 +452,31 @@ def test_an_unexpected_prebuild_error_is_said_once_and_the_tick_builds():
         th.join()
         rec, cloud, frames = tick(loop, sink, k)
         assert not rec.cloud_prebuilt and np.array_equal(cloud, fresh_cloud(frames))
+        assert rec.prebuild_miss == "failed"
     assert len(logged) == 1 and "TypeError: a bug on the prebuild path" in logged[0]
+
+
+def test_the_polling_thread_gets_its_priority_or_says_why_not(monkeypatch):
+    import os
+
+    calls: list[tuple[int, int]] = []
+
+    def setscheduler(pid, policy, param):
+        calls.append((pid, param.sched_priority))
+        if len(calls) > 1:
+            raise PermissionError("Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", setscheduler)
+    logged: list[str] = []
+    for prio in (7, 7, None):
+        loop, _, _ = manual_loop(poller_priority=prio)
+        loop.log = logged.append
+        started = threading.Thread(target=loop._poller_started, name="sensor-poller")
+        started.start()
+        started.join()
+    # Set in the polling thread itself (pid 0: the calling thread), said when refused, and
+    # left alone when None.
+    assert calls == [(0, 7), (0, 7)]
+    assert len(logged) == 1 and "keeps normal scheduling" in logged[0]
+    with pytest.raises(ValueError, match="poller_priority"):
+        LoopTuning(poller_priority=0)
