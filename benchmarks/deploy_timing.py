@@ -81,6 +81,8 @@ VARIANTS = {
     "prebuild_no_wait": {"prebuild_wait_s": 0.0},
     "prebuild_wait_3ms": {"prebuild_wait_s": 0.003},  # the default before the poller's priority
     "prebuild_wait_period": {"prebuild_wait_s": 0.1},
+    # The student's per-frame encoder in the tick, not ahead on the prebuilt cloud.
+    "no_precompute": {"precompute_features": False},
     # The polling thread polls every 1 / poll_hz only, not also when a camera announces a frame.
     "poll_only": {"wake_on_frame": False},
     # The student's per-frame encoder as torch's module, not the in-memory ONNX graph.
@@ -208,7 +210,8 @@ def main() -> None:
                 f"  {'':12s} loop work p50 / p99 of ticks with a prebuilt cloud "
                 f"{_f(s['tick_to_send_prebuilt_p50_ms'])} / {_f(s['tick_to_send_prebuilt_p99_ms'])}"
                 f", building their own {_f(s['tick_to_send_built_p50_ms'])} / "
-                f"{_f(s['tick_to_send_built_p99_ms'])} ms (why they built: {misses or '-'})"
+                f"{_f(s['tick_to_send_built_p99_ms'])} ms (why they built: {misses or '-'}) | "
+                f"student features precomputed in {100 * s['features_ahead_share']:.0f}% of ticks"
             )
     print("  targets: " + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in met.items()))
     out = Path(args.out)

@@ -355,6 +355,10 @@ class ActionSource(ABC):
     def reset(self) -> None:
         """A new episode begins."""
 
+    def precompute(self, cloud: np.ndarray) -> None:
+        """Work ahead on a (P, 4) cloud that the next tick will most likely act on (the
+        polling thread calls it with each prebuilt cloud); by default nothing."""
+
     @abstractmethod
     def act(
         self, step: int, points: torch.Tensor | None, proprio: torch.Tensor | None
@@ -372,8 +376,9 @@ class PolicySource(ActionSource):
     inference time at a two-frame history. `encoder="onnx"` (the deploy default) runs that
     per-frame encoder and the head as in-memory ONNX Runtime graphs of the same weights
     (`OnnxStudentParts`: two calls without the interpreter lock); "torch" runs the module.
-    An ONNX student (`--runtime onnx`) has no separate encoder and runs its whole graph each
-    tick.
+    `precompute` encodes a prebuilt cloud in the polling thread, before the tick that takes
+    it (matched by values as well), leaving the tick only the head. An ONNX student
+    (`--runtime onnx`) has no separate encoder and runs its whole graph each tick.
     """
 
     name = "student"
@@ -391,6 +396,11 @@ class PolicySource(ActionSource):
 
             self._parts = OnnxStudentParts(student, threads=threads)
         self._frames: list[tuple[torch.Tensor, torch.Tensor]] = []  # (cloud, features)
+        # Clouds encoded ahead by `precompute` (the newest few), and whether the last `act`
+        # found its new frame there.
+        self._ahead: list[tuple[torch.Tensor, torch.Tensor]] = []
+        self._ahead_lock = threading.Lock()
+        self.used_ahead = False
 
     def _encode(self, cloud: torch.Tensor) -> torch.Tensor:
         if self._parts is not self.student:
@@ -400,6 +410,16 @@ class PolicySource(ActionSource):
 
     def reset(self) -> None:
         self._frames = []
+        with self._ahead_lock:
+            self._ahead = []
+
+    def precompute(self, cloud: np.ndarray) -> None:
+        if not self.cached:
+            return
+        c = torch.as_tensor(cloud, dtype=torch.float32)
+        f = self._encode(c)
+        with self._ahead_lock:
+            self._ahead = [*self._ahead[-(AHEAD - 1) :], (c, f)]
 
     def act(
         self, step: int, points: torch.Tensor | None, proprio: torch.Tensor | None
@@ -409,17 +429,34 @@ class PolicySource(ActionSource):
         if not self.cached:
             return self.student.act(points, proprio).numpy().astype(np.float64)
         self.student.check_shapes(points, proprio)
-        known = list(self._frames)  # the previous tick's frames, then this tick's new ones
+        with self._ahead_lock:
+            ahead = self._ahead
+        # The previous tick's frames, those encoded ahead, then this tick's new ones.
+        known = [*self._frames, *ahead]
         features = []
+        self.used_ahead = False
         for cloud in points:
-            f = next((f for seen, f in known if seen is cloud or torch.equal(seen, cloud)), None)
-            if f is None:  # a new frame (an episode's first fills every slot: encoded once)
+            i = next(
+                (
+                    i
+                    for i, (seen, _) in enumerate(known)
+                    if seen is cloud or torch.equal(seen, cloud)
+                ),
+                None,
+            )
+            if i is None:  # a new frame (an episode's first fills every slot: encoded once)
                 f = self._encode(cloud)
                 known.append((cloud, f))
+            else:
+                f = known[i][1]
+                self.used_ahead |= len(self._frames) <= i < len(self._frames) + len(ahead)
             features.append(f)
         self._frames = list(zip(points, features, strict=True))
         action = self._parts.act_from_features(torch.stack(features), proprio)
         return action.numpy().astype(np.float64)
+
+
+AHEAD = 4  # clouds `PolicySource.precompute` keeps (about two ticks of prebuilds)
 
 
 # ----- the loop -------------------------------------------------------------------------------
@@ -486,6 +523,10 @@ class LoopTuning:
     # that is held up. (With the polling thread at normal priority on a loaded machine,
     # 10 s dry runs at load 11, a tick that waited waited 7.5 ms at p50 and 24 ms at worst.)
     prebuild_wait_s: float = 0.006
+    # Also run the action source's work ahead on each prebuilt cloud (`ActionSource.precompute`:
+    # the student's per-frame PointNet encoder, ~1 ms of the tick's ~1.4 ms of inference),
+    # in the polling thread once the cloud is built; the tick then runs only the head.
+    precompute_features: bool = True
 
     def __post_init__(self) -> None:
         if not self.phase_lock_s > 0 or self.phase_margin_s < 0:
@@ -560,6 +601,7 @@ class TickRecord:
     limited: tuple[str, ...] = ()  # safety limits that changed the targets
     num_voxels: int | None = None  # occupied voxels of the cloud (padding below 1024)
     cloud_prebuilt: bool = False  # the cloud came built from the polling thread (prebuild)
+    features_ahead: bool = False  # the student's features of the new frame came precomputed
     # Why a tick that builds an observation built its own cloud: "none" (no prebuild of its
     # frames: a frame that arrived in its own poll, or a set the poller did not expect), "late"
     # (still in progress after `prebuild_wait_s`), "failed" (the prebuild raised), "off".
@@ -780,6 +822,14 @@ class ControlLoop:
                          "the ticks build it themselves")  # fmt: skip
         finally:
             entry.done.set()
+        if entry.cloud is not None and self.cfg.tuning.precompute_features:
+            try:
+                self.source.precompute(entry.cloud.points)
+            except Exception as e:  # said once; the tick computes it itself and meets the error
+                if not self._prebuild_failed:
+                    self._prebuild_failed = True
+                    self.log(f"precomputing on the prebuilt cloud failed ({type(e).__name__}: "
+                             f"{e}); the ticks compute it themselves")  # fmt: skip
         return entry.cloud
 
     @staticmethod
@@ -992,6 +1042,7 @@ class ControlLoop:
         """Ask the source for this tick's action and send it; True when the source is done."""
         action = self.source.act(step, points, proprio)
         rec.decided = time.monotonic()
+        rec.features_ahead = bool(getattr(self.source, "used_ahead", False))
         if action is None:
             rec.finished = rec.decided
             return True

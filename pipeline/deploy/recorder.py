@@ -437,6 +437,8 @@ def timing_stats(records: Sequence[TickRecord], rate_hz: float) -> dict[str, Any
     send = _ms([r.sent - r.decided for r in closed])  # type: ignore[operator]
     # Of those ticks, the share whose cloud the polling thread had built (prebuild_cloud).
     prebuilt = sum(r.cloud_prebuilt for r in closed) / len(closed) if closed else None
+    # ... and the share whose student features of the new frame came precomputed with it.
+    ahead = sum(r.features_ahead for r in closed) / len(closed) if closed else None
     # The others: why each built its own cloud, and the loop work of both kinds of tick.
     misses = Counter(r.prebuild_miss for r in closed if r.prebuild_miss is not None)
     work_prebuilt = _ms([r.sent - r.start for r in closed if r.cloud_prebuilt])  # type: ignore[operator]
@@ -478,6 +480,7 @@ def timing_stats(records: Sequence[TickRecord], rate_hz: float) -> dict[str, Any
         "send_p50_ms": _pct(send, 50),
         "send_p99_ms": _pct(send, 99),
         "cloud_prebuilt_share": prebuilt,
+        "features_ahead_share": ahead,
         "prebuild_misses": dict(misses),
         "tick_to_send_prebuilt_p50_ms": _pct(work_prebuilt, 50),
         "tick_to_send_prebuilt_p99_ms": _pct(work_prebuilt, 99),

@@ -292,6 +292,41 @@ def test_a_dry_run_acts_on_prebuilt_clouds_identical_to_its_own(prebuild):
     assert not loop._prebuilt  # released at the end
 
 
+def test_a_dry_run_with_the_student_encodes_prebuilt_clouds_ahead_and_acts_the_same():
+    """The student's per-frame features of a prebuilt cloud are computed in the polling thread
+    (`precompute_features`); the ticks that find them act exactly as the student does on
+    their observation history."""
+    import torch
+
+    from pipeline.deploy.loop import PolicySource
+    from pipeline.distill.student import Student, StudentConfig
+
+    torch.manual_seed(0)
+    small = StudentConfig(num_points=256, point_features=(16, 32), head=(32,))
+    model = Student(small).eval()
+
+    class Watched(PolicySource):
+        def __init__(self, student):
+            super().__init__(student)
+            self.seen: list = []
+
+        def act(self, step, points, proprio):
+            self.seen.append((points.clone(), proprio.clone()))
+            return super().act(step, points, proprio)
+
+    source = Watched(model)
+    loop, _, sink = stream_loop(source, 12)
+    loop.run()
+    sent = [r for r, _, _ in sink.records if r.sent is not None]
+    assert len(sent) >= 8 and len(source.seen) == len(sent)
+    assert any(r.features_ahead for r in sent), [r.cloud_prebuilt for r in sent]
+    assert all(r.cloud_prebuilt for r in sent if r.features_ahead)
+    with torch.no_grad():
+        for r, (points, proprio) in zip(sent, source.seen, strict=True):
+            want = model.act(points, proprio).numpy()
+            assert np.abs(r.policy_action - want).max() < 1e-6
+
+
 def test_a_run_listens_to_its_cameras_only_while_it_runs():
     cams = [AnnouncingCamera("left"), AnnouncingCamera("right")]
     cfg = LoopConfig(rate_hz=20.0, max_steps=2, tuning=LoopTuning(phase_lock=False))
@@ -344,6 +379,7 @@ def test_timing_reports_the_share_of_prebuilt_clouds():
             rec.start + 0.005,
         )
         rec.cloud_prebuilt = i % 4 != 0
+        rec.features_ahead = i % 2 == 1
         if not rec.cloud_prebuilt:  # a tick that builds its own cloud takes longer
             rec.prebuild_miss = "late" if i == 0 else "none"
             rec.sent += 0.004
@@ -351,6 +387,7 @@ def test_timing_reports_the_share_of_prebuilt_clouds():
     s = timing_stats(records, 10.0)
     assert s["cloud_prebuilt_share"] == pytest.approx(0.75)
     assert s["prebuild_misses"] == {"late": 1, "none": 1}
+    assert s["features_ahead_share"] == pytest.approx(0.5)
     assert s["tick_to_send_prebuilt_p99_ms"] == pytest.approx(5.0)
     assert s["tick_to_send_built_p50_ms"] == pytest.approx(9.0)
     assert "cloud prebuilt in 75% of ticks" in format_timing(s)

@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -82,6 +83,40 @@ def test_the_deploy_source_reuses_each_frames_features_and_acts_as_the_student(e
     # First frame once (it fills both slots), then one per tick, none for the repeat, and
     # after the reset the new first frame once.
     assert encoded == [(1024, 4)] * 4
+
+
+@pytest.mark.parametrize("encoder", ["torch", "onnx"])
+def test_frames_encoded_ahead_are_used_and_give_the_same_actions(encoder):
+    """`precompute` (the deploy loop's polling thread, on a prebuilt cloud) encodes a cloud
+    before the tick: the tick then encodes nothing, finds it by its values (the history holds
+    another tensor of the same cloud) and acts exactly as without it."""
+    from pipeline.deploy.loop import AHEAD, PolicySource
+
+    torch.manual_seed(1)
+    model = Student().eval()
+    ahead, plain = PolicySource(model, encoder=encoder), PolicySource(model, encoder=encoder)
+    encoded = []
+    encode = ahead._encode
+    ahead._encode = lambda p: encoded.append(1) or encode(p)
+    h1, h2 = ObservationHistory(2), ObservationHistory(2)
+    clouds = [torch.rand(1024, 4).numpy() for _ in range(3)]
+    for k, cloud in enumerate(clouds):
+        q = torch.rand(23)
+        ahead.precompute(cloud.copy())  # (another array of the same values)
+        n = len(encoded)
+        got = ahead.act(k, *h1.push(cloud, q))
+        assert len(encoded) == n and ahead.used_ahead  # nothing encoded in the tick
+        want = plain.act(k, *h2.push(cloud, q))
+        assert not plain.used_ahead and np.array_equal(got, want)
+    # A cloud it did not see ahead is encoded in the tick; the cache keeps the newest few.
+    for _ in range(AHEAD + 2):
+        ahead.precompute(torch.rand(1024, 4).numpy())
+    assert len(ahead._ahead) == AHEAD
+    n = len(encoded)
+    ahead.act(3, *h1.push(torch.rand(1024, 4), torch.rand(23)))
+    assert len(encoded) == n + 1 and not ahead.used_ahead
+    ahead.reset()
+    assert not ahead._ahead
 
 
 def test_overfitting_a_tiny_dataset_cuts_the_loss_tenfold(tiny_dataset, tmp_path):
