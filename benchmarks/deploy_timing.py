@@ -211,7 +211,8 @@ def main() -> None:
                 f"{_f(s['tick_to_send_prebuilt_p50_ms'])} / {_f(s['tick_to_send_prebuilt_p99_ms'])}"
                 f", building their own {_f(s['tick_to_send_built_p50_ms'])} / "
                 f"{_f(s['tick_to_send_built_p99_ms'])} ms (why they built: {misses or '-'}) | "
-                f"student features precomputed in {100 * s['features_ahead_share']:.0f}% of ticks"
+                f"student features ahead in {100 * s['features_ahead_share']:.0f}% of ticks | "
+                f"{s['prebuilds_per_tick']:.2f} prebuilds per tick"
             )
     print("  targets: " + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in met.items()))
     out = Path(args.out)

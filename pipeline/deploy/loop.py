@@ -107,6 +107,11 @@ class SensorBuffer[T]:
         with self._lock:
             return self._samples[-1] if self._samples else None
 
+    def max_delay(self) -> float | None:
+        """The largest delivery delay (received - timestamp) of the samples kept, or None."""
+        with self._lock:
+            return max((x.received - x.timestamp for x in self._samples), default=None)
+
     def interval(self) -> float | None:
         """Time between the two newest samples' stamps (None with fewer than two)."""
         with self._lock:
@@ -508,13 +513,15 @@ class LoopTuning:
     wake_on_frame: bool = True
     # Build the fused cloud (fuse, voxel means, farthest point sampling: most of the
     # observation phase) in the polling thread when a frame completes the set the next tick
-    # will most likely take: the newest frame of every camera, stamped before that tick,
-    # delivered within one frame interval of it and younger than `max_sensor_age_s` (about one
-    # build per tick). A tick that takes exactly those frames (and masks) uses that cloud,
-    # waiting for it if it is still being built (up to `prebuild_wait_s`), instead of building
-    # it: the same function of the same inputs, so the same cloud. Any other set (a frame that
-    # arrives in the tick's own poll, a late camera) is built in the tick. Off for open-loop
-    # sources (a replay sends before it builds).
+    # may take: the newest frame of every camera, stamped before that tick, younger than
+    # `max_sensor_age_s` and not surely replaced before the tick (its camera's next frame,
+    # one interval later, could arrive after it with the largest delivery delay seen): two
+    # to three builds per tick with two 30 Hz cameras of 15-35 ms delay (`LoopResult.prebuilds`
+    # counts them). A tick that takes exactly those frames (and masks) uses that cloud, waiting
+    # for it if it is still being built (up to `prebuild_wait_s`), instead of building it: the
+    # same function of the same inputs, so the same cloud. Any other set (a frame that arrives
+    # in the tick's own poll, a late camera) is built in the tick. Off for open-loop sources (a
+    # replay sends before it builds).
     prebuild_cloud: bool = True
     # s a tick waits for a prebuild of its frames still in progress before it builds the cloud
     # itself (0: never waits). A build in progress has at most one build time (3-4 ms) left,
@@ -602,9 +609,9 @@ class TickRecord:
     num_voxels: int | None = None  # occupied voxels of the cloud (padding below 1024)
     cloud_prebuilt: bool = False  # the cloud came built from the polling thread (prebuild)
     features_ahead: bool = False  # the student's features of the new frame came precomputed
-    # Why a tick that builds an observation built its own cloud: "none" (no prebuild of its
-    # frames: a frame that arrived in its own poll, or a set the poller did not expect), "late"
-    # (still in progress after `prebuild_wait_s`), "failed" (the prebuild raised), "off".
+    # Why a tick that builds an observation built its own cloud: "in_tick" (a frame that its
+    # own poll took in), "none" (no prebuild of its frames: a set the poller did not expect),
+    # "late" (still in progress after `prebuild_wait_s`), "failed" (the prebuild raised), "off".
     prebuild_miss: str | None = None
 
     @property
@@ -653,6 +660,7 @@ class LoopResult:
     outcome: EpisodeOutcome | None  # from the simulated rig; None on hardware
     sensor_errors: dict[str, str]
     rate_hz: float
+    prebuilds: int = 0  # clouds the polling thread built ahead while the loop ticked
 
     @property
     def holds(self) -> list[TickRecord]:
@@ -738,6 +746,7 @@ class ControlLoop:
         self._prebuilt: dict[tuple[int, ...], _Prebuild] = {}
         self._prebuilt_lock = threading.Lock()
         self._prebuild_failed = False  # an unexpected prebuild error was logged
+        self._prebuild_count = 0  # builds started by `_prebuild`
         self._sched: TickScheduler | None = None  # while the loop ticks (not while it locks)
 
     def _mask_of(self, frame: Frame) -> np.ndarray:
@@ -808,6 +817,7 @@ class ControlLoop:
             if key in self._prebuilt:
                 return None
             self._prebuilt[key] = entry  # before building: a tick taking these frames waits
+            self._prebuild_count += 1
             while len(self._prebuilt) > PREBUILT:
                 del self._prebuilt[next(iter(self._prebuilt))]
         try:
@@ -832,14 +842,18 @@ class ControlLoop:
                              f"{e}); the ticks compute it themselves")  # fmt: skip
         return entry.cloud
 
-    @staticmethod
-    def _for_tick(buf: SensorBuffer, s: Sample, deadline: float) -> bool:
-        """Whether the tick at `deadline` will most likely take frame `s` of camera `buf`:
-        stamped before the tick and delivered within one frame interval of it. Building only
-        such sets costs about one build per tick, not one per frame arrival (two 30 Hz
-        cameras deliver six frames a 10 Hz tick)."""
-        gap = buf.interval()
-        return gap is not None and s.timestamp <= deadline and s.received > deadline - gap
+    def _for_tick(self, buf: SensorBuffer, s: Sample, deadline: float) -> bool:
+        """Whether the tick at `deadline` may take frame `s` of camera `buf`: stamped before
+        the tick, and the camera's next frame (captured one frame interval later) can still
+        arrive after the tick, given the largest delivery delay among the frames kept (plus
+        `phase_margin_s`). A frame that is surely replaced before the tick is not built:
+        two 30 Hz cameras deliver six frames a 10 Hz tick. (The frame's own delay instead
+        of the largest missed a quarter of the ticks at 15-35 ms delays: a slow next frame
+        leaves the tick with a frame delivered more than one interval before it.)"""
+        gap, delay = buf.interval(), buf.max_delay()
+        if gap is None or delay is None or s.timestamp > deadline:
+            return False
+        return s.timestamp + gap + delay + self.cfg.tuning.phase_margin_s >= deadline
 
     def _prebuilt_for(self, frames: Sequence[Frame]) -> tuple[_Prebuild | None, str | None]:
         """(the finished prebuild of exactly these frames (the same objects, in camera order),
@@ -862,7 +876,13 @@ class ControlLoop:
             assert entry.cloud is not None
             rec.cloud_prebuilt = True
             return entry.cloud
-        rec.prebuild_miss = miss or "none"  # (masks remade meanwhile: a set it did not build)
+        if miss is None:  # (masks remade meanwhile: a set it did not build)
+            miss = "none"
+        if miss == "none" and any(
+            t is not None and t >= rec.start for t in rec.frame_received.values()
+        ):
+            miss = "in_tick"  # a frame the tick's own poll took in
+        rec.prebuild_miss = miss
         return self.builder.build(frames, masks)
 
     def request_stop(self, reason: str) -> None:
@@ -939,6 +959,7 @@ class ControlLoop:
             self.status() if self.status is not None else None,
             dict(self.poller.errors),
             cfg.rate_hz,
+            self._prebuild_count,
         )
 
     def _warm_up(self) -> None:

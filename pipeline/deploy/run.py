@@ -280,6 +280,8 @@ def _run_loop(cfg, task, episode, source, history, loop_cfg, out, early, hardwar
 def _report(cfg, task, episode, student_path, result, recorder, replay, loop_cfg, bag, out, sig):
     """Write timing.json, print the summary and the paths; a signal exits 128 + its number."""
     stats = timing_stats(result.records, loop_cfg.rate_hz)
+    # Clouds the polling thread built ahead, per tick (what the prebuild costs beside the ticks).
+    stats["prebuilds_per_tick"] = result.prebuilds / max(1, len(result.records))
     outcome = None if result.outcome is None else asdict(result.outcome)
     summary: dict[str, Any] = {
         "task": task.name,

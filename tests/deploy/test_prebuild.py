@@ -195,7 +195,7 @@ def test_a_tick_that_took_other_frames_or_masks_builds_its_own():
     cams["left"].frame = fl2
     rec, cloud, frames = tick(loop, sink, 0)
     assert frames[0] is fl2 and frames[1] is fr1
-    assert not rec.cloud_prebuilt and len(builder.threads) == 2 and rec.prebuild_miss == "none"
+    assert not rec.cloud_prebuilt and len(builder.threads) == 2 and rec.prebuild_miss == "in_tick"
     assert np.array_equal(cloud, fresh_cloud([fl2, fr1]))
     # Prebuilt now, that set is used ...
     assert loop.prebuild() is not None
@@ -206,7 +206,7 @@ def test_a_tick_that_took_other_frames_or_masks_builds_its_own():
     # made again): the same frames, built again.
     loop._masks.clear()
     rec, cloud, _ = tick(loop, sink, 2)
-    assert not rec.cloud_prebuilt and len(builder.threads) == 4
+    assert not rec.cloud_prebuilt and len(builder.threads) == 4 and rec.prebuild_miss == "none"
     assert np.array_equal(cloud, fresh_cloud([fl2, fr1]))
 
 
@@ -275,6 +275,9 @@ def test_a_dry_run_acts_on_prebuilt_clouds_identical_to_its_own(prebuild):
     loop, builder, sink = stream_loop(CloudSource(), 14, prebuild_cloud=prebuild)
     result = loop.run()
     assert len(result.records) == 14
+    # Builds ahead: counted, a few per tick at most (only sets a tick may take).
+    assert result.prebuilds == builder.threads.count("sensor-poller")
+    assert (result.prebuilds > 0) == prebuild and result.prebuilds <= 4 * 14
     sent = [(r, c, f) for r, c, f in sink.records if r.sent is not None]
     assert len(sent) >= 10  # (a loaded machine may hold for a late frame now and then)
     prebuilt = [r.cloud_prebuilt for r, _, _ in sent]
