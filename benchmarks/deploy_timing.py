@@ -63,8 +63,6 @@ VARIANTS = {
     "default": {},  # SCHED_FIFO priority 10 for the tick thread where permitted
     "normal_sched": {"realtime_priority": None},  # the tick thread scheduled like the rest
     "poller_normal": {"poller_priority": None},  # the polling thread scheduled like the rest
-    # The polling thread at normal priority and ticks waiting 3 ms for a prebuild (as before).
-    "prebuild_before": {"poller_priority": None, "prebuild_wait_s": 0.003},
     "py_switch": {"switch_interval_s": 0.005},  # Python's default GIL hand-off interval
     "no_spin": {"spin_s": 0.0},  # sleep only, no busy-wait before the deadline
     "free_phase": {"phase_lock": False},  # ticks at a random phase of the camera stream

@@ -361,8 +361,9 @@ class ActionSource(ABC):
         """A new episode begins."""
 
     def precompute(self, cloud: np.ndarray) -> None:
-        """Work ahead on a (P, 4) cloud that the next tick will most likely act on (the
-        polling thread calls it with each prebuilt cloud); by default nothing."""
+        """Work ahead on a (P, 4) cloud that the next tick may act on (the polling thread
+        calls it with each prebuilt cloud that no newer frame has replaced); by default
+        nothing."""
 
     @abstractmethod
     def act(
@@ -402,7 +403,7 @@ class PolicySource(ActionSource):
             self._parts = OnnxStudentParts(student, threads=threads)
         self._frames: list[tuple[torch.Tensor, torch.Tensor]] = []  # (cloud, features)
         # Clouds encoded ahead by `precompute` (the newest few), and whether the last `act`
-        # found its new frame there.
+        # found its newest frame's features there.
         self._ahead: list[tuple[torch.Tensor, torch.Tensor]] = []
         self._ahead_lock = threading.Lock()
         self.used_ahead = False
@@ -436,32 +437,27 @@ class PolicySource(ActionSource):
         self.student.check_shapes(points, proprio)
         with self._ahead_lock:
             ahead = self._ahead
-        # The previous tick's frames, those encoded ahead, then this tick's new ones.
+        # The previous tick's frames, those encoded ahead, then this tick's new ones, matched
+        # by value (the history's rows are copies).
         known = [*self._frames, *ahead]
         features = []
-        self.used_ahead = False
         for cloud in points:
-            i = next(
-                (
-                    i
-                    for i, (seen, _) in enumerate(known)
-                    if seen is cloud or torch.equal(seen, cloud)
-                ),
-                None,
-            )
+            i = next((i for i, (seen, _) in enumerate(known) if torch.equal(seen, cloud)), None)
             if i is None:  # a new frame (an episode's first fills every slot: encoded once)
                 f = self._encode(cloud)
                 known.append((cloud, f))
             else:
                 f = known[i][1]
-                self.used_ahead |= len(self._frames) <= i < len(self._frames) + len(ahead)
             features.append(f)
+        # Where the newest frame's features came from (i: the last one looked up).
+        n = len(self._frames)
+        self.used_ahead = i is not None and n <= i < n + len(ahead)
         self._frames = list(zip(points, features, strict=True))
         action = self._parts.act_from_features(torch.stack(features), proprio)
         return action.numpy().astype(np.float64)
 
 
-AHEAD = 4  # clouds `PolicySource.precompute` keeps (about two ticks of prebuilds)
+AHEAD = 6  # clouds `PolicySource.precompute` keeps (2-3 ticks of prebuilds)
 
 
 # ----- the loop -------------------------------------------------------------------------------
@@ -608,10 +604,11 @@ class TickRecord:
     limited: tuple[str, ...] = ()  # safety limits that changed the targets
     num_voxels: int | None = None  # occupied voxels of the cloud (padding below 1024)
     cloud_prebuilt: bool = False  # the cloud came built from the polling thread (prebuild)
-    features_ahead: bool = False  # the student's features of the new frame came precomputed
-    # Why a tick that builds an observation built its own cloud: "in_tick" (a frame that its
-    # own poll took in), "none" (no prebuild of its frames: a set the poller did not expect),
-    # "late" (still in progress after `prebuild_wait_s`), "failed" (the prebuild raised), "off".
+    features_ahead: bool = False  # the newest frame's student features came precomputed
+    # Why a tick that builds an observation built its own cloud: "in_tick" (a frame received
+    # after the tick began: its own poll, or the poller just then, took it in), "none" (no
+    # prebuild of its frames: a set the poller did not expect), "late" (still in progress
+    # after `prebuild_wait_s`), "failed" (the prebuild raised), "off".
     prebuild_miss: str | None = None
 
     @property
@@ -660,7 +657,7 @@ class LoopResult:
     outcome: EpisodeOutcome | None  # from the simulated rig; None on hardware
     sensor_errors: dict[str, str]
     rate_hz: float
-    prebuilds: int = 0  # clouds the polling thread built ahead while the loop ticked
+    prebuilds: int = 0  # builds the polling thread started ahead (also failed or empty ones)
 
     @property
     def holds(self) -> list[TickRecord]:
@@ -746,6 +743,8 @@ class ControlLoop:
         self._prebuilt: dict[tuple[int, ...], _Prebuild] = {}
         self._prebuilt_lock = threading.Lock()
         self._prebuild_failed = False  # an unexpected prebuild error was logged
+        # The source's work ahead on prebuilt clouds (off after its first failure).
+        self._precomputes = self._prebuilds and cfg.tuning.precompute_features
         self._prebuild_count = 0  # builds started by `_prebuild`
         self._sched: TickScheduler | None = None  # while the loop ticks (not while it locks)
 
@@ -792,7 +791,7 @@ class ControlLoop:
     def prebuild(self) -> BuiltCloud | None:
         """Build the fused cloud of the newest frame of every camera, if each is younger than
         `max_sensor_age_s`, the set is not built yet and, while the loop ticks, it is the set
-        the next tick will most likely take (`_for_tick`), and keep it for the tick that takes
+        the next tick may take (`_for_tick`), and keep it for the tick that takes
         exactly these frames. Returns it; None when there is no such set, or when the build
         failed (an empty cloud: the tick taking these frames builds them and meets the error)."""
         return self._prebuild(self._sched)
@@ -823,6 +822,11 @@ class ControlLoop:
         try:
             entry.masks = tuple(self._mask_of(f) for f in frames)
             entry.cloud = self.builder.build(list(frames), list(entry.masks))
+            # The source's work ahead, before `done`: a tick waiting for this cloud then finds
+            # its features too (set after, it would encode them itself meanwhile, a second
+            # encoder run taking the other core). Not for a set a newer frame has replaced.
+            if self._precomputes and not self._superseded(frames):
+                self._precompute(entry.cloud.points)
         except EmptyPointCloudError:
             pass  # expected now and then: the tick taking these frames meets it and holds
         except Exception as e:  # a bug on this path: said once, the ticks build for themselves
@@ -832,15 +836,23 @@ class ControlLoop:
                          "the ticks build it themselves")  # fmt: skip
         finally:
             entry.done.set()
-        if entry.cloud is not None and self.cfg.tuning.precompute_features:
-            try:
-                self.source.precompute(entry.cloud.points)
-            except Exception as e:  # said once; the tick computes it itself and meets the error
-                if not self._prebuild_failed:
-                    self._prebuild_failed = True
-                    self.log(f"precomputing on the prebuilt cloud failed ({type(e).__name__}: "
-                             f"{e}); the ticks compute it themselves")  # fmt: skip
         return entry.cloud
+
+    def _superseded(self, frames: tuple[Frame, ...]) -> bool:
+        """Whether a camera has delivered a frame newer than its one in `frames`."""
+        for buf, f in zip(self.frames.values(), frames, strict=True):
+            s = buf.latest()
+            if s is not None and s.value is not f:
+                return True
+        return False
+
+    def _precompute(self, cloud: np.ndarray) -> None:
+        try:
+            self.source.precompute(cloud)
+        except Exception as e:  # said once, then off: the ticks compute it (and meet the error)
+            self._precomputes = False
+            self.log(f"precomputing on the prebuilt cloud failed ({type(e).__name__}: {e}); "
+                     "the ticks compute it themselves")  # fmt: skip
 
     def _for_tick(self, buf: SensorBuffer, s: Sample, deadline: float) -> bool:
         """Whether the tick at `deadline` may take frame `s` of camera `buf`: stamped before
@@ -881,7 +893,7 @@ class ControlLoop:
         if miss == "none" and any(
             t is not None and t >= rec.start for t in rec.frame_received.values()
         ):
-            miss = "in_tick"  # a frame the tick's own poll took in
+            miss = "in_tick"  # a frame received after the tick began
         rec.prebuild_miss = miss
         return self.builder.build(frames, masks)
 

@@ -322,8 +322,12 @@ def test_a_dry_run_with_the_student_encodes_prebuilt_clouds_ahead_and_acts_the_s
     loop.run()
     sent = [r for r, _, _ in sink.records if r.sent is not None]
     assert len(sent) >= 8 and len(source.seen) == len(sent)
-    assert any(r.features_ahead for r in sent), [r.cloud_prebuilt for r in sent]
-    assert all(r.cloud_prebuilt for r in sent if r.features_ahead)
+    # A prebuilt cloud comes with its features (encoded before the prebuild is done; on a
+    # loaded machine a newer frame arriving during the build skips that now and then).
+    prebuilt = [r.features_ahead for r in sent if r.cloud_prebuilt]
+    assert prebuilt and sum(prebuilt) >= len(prebuilt) / 2, [
+        (r.cloud_prebuilt, r.features_ahead) for r in sent
+    ]
     with torch.no_grad():
         for r, (points, proprio) in zip(sent, source.seen, strict=True):
             want = model.act(points, proprio).numpy()
@@ -499,10 +503,10 @@ def test_an_unexpected_prebuild_error_is_said_once_and_the_tick_builds():
 def test_the_polling_thread_gets_its_priority_or_says_why_not(monkeypatch):
     import os
 
-    calls: list[tuple[int, int]] = []
+    calls: list[tuple[int, int, str]] = []
 
     def setscheduler(pid, policy, param):
-        calls.append((pid, param.sched_priority))
+        calls.append((pid, param.sched_priority, threading.current_thread().name))
         if len(calls) > 1:
             raise PermissionError("Operation not permitted")
 
@@ -511,12 +515,64 @@ def test_the_polling_thread_gets_its_priority_or_says_why_not(monkeypatch):
     for prio in (7, 7, None):
         loop, _, _ = manual_loop(poller_priority=prio)
         loop.log = logged.append
-        started = threading.Thread(target=loop._poller_started, name="sensor-poller")
-        started.start()
-        started.join()
+        loop.poller.start()
+        loop.poller.stop()
     # Set in the polling thread itself (pid 0: the calling thread), said when refused, and
     # left alone when None.
-    assert calls == [(0, 7), (0, 7)]
+    assert calls == [(0, 7, "sensor-poller"), (0, 7, "sensor-poller")]
     assert len(logged) == 1 and "keeps normal scheduling" in logged[0]
     with pytest.raises(ValueError, match="poller_priority"):
         LoopTuning(poller_priority=0)
+
+
+def test_a_frame_is_prebuilt_while_its_replacement_could_still_miss_the_tick():
+    """`_for_tick`: frame s (stamp t, interval gap) may be the tick's while its camera's next
+    frame, captured at t + gap, could arrive after the deadline with the largest delay kept."""
+    from pipeline.deploy.loop import SensorBuffer
+
+    loop, _, _ = manual_loop()
+    margin = loop.cfg.tuning.phase_margin_s
+    buf: SensorBuffer[int] = SensorBuffer("left", 8)
+    for k, delay in enumerate((0.015, 0.035, 0.015)):  # 33 ms frames, 15-35 ms delays
+        buf.push(k * 0.033, k, k * 0.033 + delay)
+    s = buf.latest()
+    assert buf.max_delay() == pytest.approx(0.035) and buf.interval() == pytest.approx(0.033)
+    last = 0.066 + 0.033 + 0.035 + margin  # the latest deadline its successor may miss
+    # Delivered 39 ms before this tick, more than one interval: still its frame if the next
+    # one is slow (its own 15 ms delay alone would say it is surely replaced).
+    assert loop._for_tick(buf, s, 0.120)
+    assert loop._for_tick(buf, s, last - 1e-6)
+    assert not loop._for_tick(buf, s, last + 1e-3)  # the next frame surely arrives first
+    assert not loop._for_tick(buf, s, 0.060)  # stamped after the tick
+    assert SensorBuffer("x").max_delay() is None
+
+
+def test_work_ahead_runs_on_current_sets_and_stops_after_a_failure():
+    class Ahead(CloudSource):
+        def __init__(self, fail: bool):
+            self.fail, self.seen = fail, []
+
+        def precompute(self, cloud):
+            self.seen.append(cloud)
+            if self.fail:
+                raise RuntimeError("encoder broke")
+
+    for fail in (False, True):
+        logged: list[str] = []
+        loop, cams, _ = manual_loop()
+        loop.source, loop.log = Ahead(fail), logged.append
+        t = time.monotonic() - 0.01
+        fr = frame("right", t, 9)
+        for k in range(2):
+            deliver(loop, cams, left=frame("left", t + k * 0.01, k), right=fr)
+            built = loop.prebuild()
+            assert built is not None  # a failing precompute leaves the cloud to the tick
+        # Each prebuilt cloud was handed over, before its prebuild was marked done; after a
+        # failure, said once, no more.
+        assert len(loop.source.seen) == (1 if fail else 2)
+        assert loop.source.seen[-1] is not None and len(logged) == int(fail)
+        # A set that a newer frame has replaced is not worked on.
+        fl = cams["left"].frame
+        assert not loop._superseded((fl, fr))
+        deliver(loop, cams, left=frame("left", t + 0.05, 7))
+        assert loop._superseded((fl, fr))
