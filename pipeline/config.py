@@ -62,3 +62,20 @@ def output_folder(path: Path, flag: str = "out") -> Iterator[Path]:
         if created and path.is_dir() and not _holds_files(path):
             shutil.rmtree(created[-1] if not _holds_files(created[-1]) else path)
         raise
+
+
+# ----- run folders ---------------------------------------------------------------------------
+
+
+def task_folder(task: str) -> str:
+    """A task spec as a folder name: its options' ':' becomes '@' ("retrieval@start=pre_contact"),
+    since Windows allows no ':' in a path (a clone with one fails there)."""
+    return task.replace(":", "@")
+
+
+def run_folder(out: Path, task: str, method: str, seed: int) -> Path:
+    """OUT/<task>/<method>/seed<k>, the task as `task_folder` names it; a run folder written
+    before that naming (the task spec's ':' kept) is still found, so it resumes."""
+    d = Path(out) / task_folder(task) / method / f"seed{seed}"
+    legacy = Path(out) / task / method / f"seed{seed}"
+    return legacy if legacy != d and legacy.is_dir() and not d.exists() else d

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pipeline.config import check_finite, check_range, output_folder
+from pipeline.config import check_finite, check_range, output_folder, task_folder
 from pipeline.distill.dataset import DatasetError, DatasetSpec, EpisodeWriter
 from pipeline.interrupt import Interrupted, resume_command
 from pipeline.sim.tasks import DEFAULT_TASK, Task, get_task_class
@@ -57,7 +57,11 @@ class CollectConfig:
         check_range("flush-every", self.flush_every, 1, 10_000)
 
     def out_dir(self) -> Path:
-        return Path(self.out) if self.out is not None else Path("data/datasets") / self.task
+        return (
+            Path(self.out)
+            if self.out is not None
+            else Path("data/datasets") / task_folder(self.task)
+        )
 
 
 class TeacherTooWeak(DatasetError):

@@ -16,6 +16,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from pipeline.config import task_folder
 from pipeline.teacher.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -143,9 +144,8 @@ def load_student(path: Path) -> tuple[Student, dict[str, Any]]:
 
 def latest_student(task: str, root: Path = Path("data/students")) -> Path:
     """The newest student checkpoint of `task` under `root`."""
-    found = sorted(
-        Path(root).glob(f"{task}/**/student.safetensors"), key=lambda p: p.stat().st_mtime
-    )
+    runs = Path(root).glob(f"{task_folder(task)}/**/student.safetensors")
+    found = sorted(runs, key=lambda p: p.stat().st_mtime)
     if not found:
         raise CheckpointError(
             f"no student for {task!r} under {root}; train one with `pipeline distill` or pass "

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pipeline.config import check_finite, check_range, output_folder
+from pipeline.config import check_finite, check_range, output_folder, task_folder
 from pipeline.distill.dataset import STATE_FILE, DatasetError, FrameArrays, load_dataset
 from pipeline.distill.student import Student, StudentConfig, load_student, save_student
 from pipeline.interrupt import Interrupted, StopRequests, resume_command
@@ -209,7 +209,7 @@ def train_student(
     """
     root = Path(cfg.dataset) if cfg.dataset is not None else latest_dataset()
     task, _ = dataset_task(root)
-    out = Path(cfg.out) if cfg.out is not None else Path("data/students") / task
+    out = Path(cfg.out) if cfg.out is not None else Path("data/students") / task_folder(task)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(max(1, cfg.threads))
@@ -354,12 +354,12 @@ def run_distill(cfg: DistillConfig) -> dict[str, Any]:
             raise ValueError("--eval-only --student without --dataset needs --teacher PATH")
         _, meta = load_student(Path(cfg.student))
         task = str(meta["task"])
-        out = Path(cfg.out) if cfg.out is not None else Path("data/students") / task
+        out = Path(cfg.out) if cfg.out is not None else Path("data/students") / task_folder(task)
         with output_folder(out):
             return _distill(cfg, Path(str(meta.get("dataset", ""))), task, cfg.teacher, out)
     root = Path(cfg.dataset) if cfg.dataset is not None else latest_dataset()
     task, teacher = dataset_task(root)
-    out = Path(cfg.out) if cfg.out is not None else Path("data/students") / task
+    out = Path(cfg.out) if cfg.out is not None else Path("data/students") / task_folder(task)
     load_dataset(root)  # a missing, empty or corrupt dataset fails here, before any folder
     with output_folder(out):  # checked writable before any work; removed again if left empty
         return _distill(cfg, root, task, teacher, out)

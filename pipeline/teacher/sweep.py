@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import check_finite, check_range, check_writable
+from pipeline.config import check_finite, check_range, check_writable, run_folder, task_folder
 
 DEFAULT_FILE = Path("sweeps/box_push.toml")
 # The runner's own flags: a sweep sets them per run, so --set and [options] may not.
@@ -171,7 +171,8 @@ def plan(cfg: SweepConfig) -> tuple[Path, list[SweepRun]]:
 
 
 def run_dir(out: Path, run: SweepRun) -> Path:
-    return out / run.variant / run.task / run.method / f"seed{run.seed}"
+    """Where `pipeline teacher --out OUT/<variant>` writes the run (`run_folder`)."""
+    return run_folder(out / run.variant, run.task, run.method, run.seed)
 
 
 def state_of(out: Path, run: SweepRun) -> str:
@@ -297,7 +298,7 @@ def _schedule(cfg: SweepConfig, out: Path, todo: list[SweepRun], states) -> dict
     pending: dict[Any, SweepRun] = {}
     logs: dict[SweepRun, Path] = {}
     for r in todo:
-        log = out / "logs" / r.variant / r.task / r.method / f"seed{r.seed}.log"
+        log = out / "logs" / r.variant / task_folder(r.task) / r.method / f"seed{r.seed}.log"
         log.unlink(missing_ok=True)
         logs[r] = log
         args = teacher_command(out, r, cfg.threads, states[r] == "unfinished")

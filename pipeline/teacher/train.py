@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from pipeline.config import check_finite, check_range, check_writable
+from pipeline.config import check_finite, check_range, check_writable, run_folder, task_folder
 from pipeline.interrupt import Interrupted, StopRequests, resume_command
 from pipeline.sim.tasks import DEFAULT_TASK, get_task_class
 from pipeline.teacher.checkpoint import (
@@ -108,7 +108,7 @@ class TeacherConfig:
         check_range("ppo.minibatches", p.minibatches, 1, self.num_envs * p.rollout_steps)
 
     def run_dir(self) -> Path:
-        return Path(self.out) / self.task / self.method / f"seed{self.seed}"
+        return run_folder(Path(self.out), self.task, self.method, self.seed)
 
 
 def _jsonable(x: Any) -> Any:
@@ -645,7 +645,7 @@ def load_teacher(path: Path, task: str | None = None):
 def latest_teacher(task: str, root: Path = Path("data/teachers")) -> Path:
     """The newest teacher checkpoint of `task` under `root` (best, else last)."""
     found = []
-    for run in Path(root).glob(f"{task}/*/seed*"):
+    for run in Path(root).glob(f"{task_folder(task)}/*/seed*"):
         for name in ("best.safetensors", "last.safetensors"):
             if (run / name).is_file():
                 found.append(run / name)

@@ -320,6 +320,7 @@ def test_correlated_noise_is_the_tasks_default_and_restarts_with_each_episode(
     # Episodes of 8 steps, so that some end within the 64 steps.
     run = TeacherRun(tiny(tmp_path, total_steps=128, task="box_push:episode_steps=8"))
     run.run()
+    assert run.dir.relative_to(tmp_path).parts[-3] == "box_push@episode_steps=8"  # no ':'
     assert json.loads((run.dir / "config.json").read_text())["ppo"]["noise_correlation"] == 0.8
     assert run.ppo.noise is not None and run.ppo.noise.shape == (4, 2)
     assert len(ended) == 128 // 4 and any(bool(d.any()) for d in ended)
@@ -327,3 +328,19 @@ def test_correlated_noise_is_the_tasks_default_and_restarts_with_each_episode(
     assert TeacherRun(tiny(tmp_path / "b", ppo=explicit)).ppo.cfg.noise_correlation == 0.0
     with pytest.raises(ValueError, match="noise-correlation"):
         tiny(tmp_path / "c", ppo=dataclasses.replace(SMALL_PPO, noise_correlation=1.0))
+
+
+def test_run_folders_name_task_options_without_colons_and_find_older_ones(tmp_path):
+    from pipeline.config import run_folder, task_folder
+
+    assert task_folder("retrieval:start=pre_contact") == "retrieval@start=pre_contact"
+    assert task_folder("singulation") == "singulation"
+    want = tmp_path / "retrieval@start=pre_contact" / "tr" / "seed1"
+    assert run_folder(tmp_path, "retrieval:start=pre_contact", "tr", 1) == want
+    # A run folder of the earlier naming (with the ':') is where such a run resumes ...
+    legacy = tmp_path / "retrieval:start=pre_contact" / "tr" / "seed1"
+    legacy.mkdir(parents=True)
+    assert run_folder(tmp_path, "retrieval:start=pre_contact", "tr", 1) == legacy
+    # ... unless the new one exists too.
+    want.mkdir(parents=True)
+    assert run_folder(tmp_path, "retrieval:start=pre_contact", "tr", 1) == want
