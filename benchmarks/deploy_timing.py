@@ -79,8 +79,8 @@ VARIANTS = {
     "prebuild_no_wait": {"prebuild_wait_s": 0.0},
     "prebuild_wait_3ms": {"prebuild_wait_s": 0.003},  # the default before the poller's priority
     "prebuild_wait_period": {"prebuild_wait_s": 0.1},
-    # The student's per-frame encoder in the tick, not ahead on the prebuilt cloud.
-    "no_precompute": {"precompute_features": False},
+    # The student's per-frame encoder run ahead on each prebuilt cloud, not in the tick.
+    "precompute": {"precompute_features": True},
     # The polling thread polls every 1 / poll_hz only, not also when a camera announces a frame.
     "poll_only": {"wake_on_frame": False},
     # The student's per-frame encoder as torch's module, not the in-memory ONNX graph.

@@ -527,9 +527,12 @@ class LoopTuning:
     # 10 s dry runs at load 11, a tick that waited waited 7.5 ms at p50 and 24 ms at worst.)
     prebuild_wait_s: float = 0.006
     # Also run the action source's work ahead on each prebuilt cloud (`ActionSource.precompute`:
-    # the student's per-frame PointNet encoder, ~1 ms of the tick's ~1.4 ms of inference),
-    # in the polling thread once the cloud is built; the tick then runs only the head.
-    precompute_features: bool = True
+    # the student's per-frame PointNet encoder), in the polling thread before the prebuild is
+    # done; the tick then runs only the head. Off by default: on the idle 2-core machine (60 s
+    # dry runs, two each, 2026-12-25) it cut the loop work's p50 from 4.3-4.4 to 3.0-3.2 ms
+    # but raised its p99 from 8.6 to 9.2-9.4 ms: the busier polling thread takes in more
+    # frames late, and 85% of the ticks found their cloud prebuilt against 89-95%.
+    precompute_features: bool = False
 
     def __post_init__(self) -> None:
         if not self.phase_lock_s > 0 or self.phase_margin_s < 0:

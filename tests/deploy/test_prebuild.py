@@ -318,7 +318,7 @@ def test_a_dry_run_with_the_student_encodes_prebuilt_clouds_ahead_and_acts_the_s
             return super().act(step, points, proprio)
 
     source = Watched(model)
-    loop, _, sink = stream_loop(source, 12)
+    loop, _, sink = stream_loop(source, 12, precompute_features=True)
     loop.run()
     sent = [r for r, _, _ in sink.records if r.sent is not None]
     assert len(sent) >= 8 and len(source.seen) == len(sent)
@@ -559,7 +559,7 @@ def test_work_ahead_runs_on_current_sets_and_stops_after_a_failure():
 
     for fail in (False, True):
         logged: list[str] = []
-        loop, cams, _ = manual_loop()
+        loop, cams, _ = manual_loop(precompute_features=True)
         loop.source, loop.log = Ahead(fail), logged.append
         t = time.monotonic() - 0.01
         fr = frame("right", t, 9)
@@ -576,3 +576,17 @@ def test_work_ahead_runs_on_current_sets_and_stops_after_a_failure():
         assert not loop._superseded((fl, fr))
         deliver(loop, cams, left=frame("left", t + 0.05, 7))
         assert loop._superseded((fl, fr))
+
+
+def test_work_ahead_is_off_by_default():
+    class Ahead(CloudSource):
+        seen = 0
+
+        def precompute(self, cloud):
+            type(self).seen += 1
+
+    loop, cams, _ = manual_loop()
+    loop.source = Ahead()
+    t = time.monotonic() - 0.01
+    deliver(loop, cams, left=frame("left", t, 1), right=frame("right", t, 2))
+    assert loop.prebuild() is not None and Ahead.seen == 0
