@@ -9,8 +9,9 @@ sweep's option overrides), and writes into DIR (or --out):
                                           success at 40% of training (mean +- std over seeds),
                                           steps to 70% (mean over the runs that got there)
     runs.csv                              one row per run, the same figures
-    curves_<task>.png                     evaluation success per method: mean and a +-1 std
-                                          band over seeds (the paper's figure)
+    curves_<task>.png                     evaluation success per method: each seed (thin),
+                                          the mean and a +-1 std band where every seed counts
+                                          (the paper's figure), dashed where only some do
 
 Box Push runs also get the success of their best policy from each start (64 seeded episodes per
 run, cached beside the checkpoint), and a group counts the runs that solve both starts (each at
@@ -86,11 +87,19 @@ def find_runs(root: Path) -> list[Run]:
         evals = [(int(r["step"]), float(r["eval_success"])) for r in rows if "eval_success" in r]
         summary_path = d / "summary.json"
         summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
-        steps = int(summary["steps"]) if summary else max((int(r["step"]) for r in rows), default=0)
+        steps = max((int(r["step"]) for r in rows), default=0)
+        if summary:
+            steps = max(steps, int(summary["steps"]))
+        total = int(cfg["total_steps"])
+        # A summary is written when a run ends; one resumed to a larger budget (the config says
+        # so) keeps its old summary until it ends again, and is unfinished meanwhile.
+        finished = summary is not None and (
+            int(summary["steps"]) >= total or bool(summary.get("stopped_at_success"))
+        )
         run = Run(
             dir=d, variant=variant, task=str(cfg["task"]), method=str(cfg["method"]),
-            seed=int(cfg.get("seed", 0)), total_steps=int(cfg["total_steps"]), evals=evals,
-            finished=summary is not None, steps=steps,
+            seed=int(cfg.get("seed", 0)), total_steps=total, evals=evals,
+            finished=finished, steps=steps,
             stopped_at_success=bool(summary and summary.get("stopped_at_success")),
             wall_s=summary.get("wall_s") if summary else None,
         )  # fmt: skip
@@ -304,6 +313,18 @@ def curve_band(runs: list[Run]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     return grid, mean, std, count
 
 
+def seed_spans(count: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Masks over a curve's steps: where all `n` seeds count (the mean and its band are drawn
+    solid), and where only some do (dashed: a mean over fewer seeds, e.g. past the budget of the
+    others, is another quantity). The dashed span also takes the last full step so it joins."""
+    full = count == n
+    part = (count > 0) & ~full
+    if part.any() and full.any():
+        joins = np.flatnonzero(full[:-1] & part[1:])
+        part[joins] = True
+    return full, part
+
+
 def plot_curves(runs: list[Run], path: Path, title: str) -> None:
     import matplotlib
 
@@ -316,10 +337,16 @@ def plot_curves(runs: list[Run], path: Path, title: str) -> None:
     fig, ax = plt.subplots(figsize=(7, 4))
     for i, (name, rs) in enumerate(sorted(groups.items())):
         steps, mean, std, count = curve_band(rs)
-        keep = count > 0
-        ax.plot(steps[keep], mean[keep], color=f"C{i}", label=f"{name} ({len(rs)} seeds)")
-        ax.fill_between(steps[keep], (mean - std)[keep], (mean + std)[keep], color=f"C{i}",
-                        alpha=0.2, linewidth=0)  # fmt: skip
+        full, part = seed_spans(count, len(rs))
+        for r in rs:  # each seed thin: success over seeds is often all-or-nothing
+            if r.evals:
+                s, v = zip(*r.evals, strict=True)
+                ax.plot(s, v, color=f"C{i}", alpha=0.35, linewidth=0.8)
+        label = f"{name} (mean of {len(rs)} seeds; thin: each seed)"
+        ax.plot(np.where(full, steps, np.nan), mean, color=f"C{i}", label=label)
+        ax.plot(np.where(part, steps, np.nan), mean, color=f"C{i}", linestyle="--")
+        lo, hi = np.clip(mean - std, 0.0, 1.0), np.clip(mean + std, 0.0, 1.0)
+        ax.fill_between(steps, lo, hi, where=full, color=f"C{i}", alpha=0.15, linewidth=0)
     ax.set(xlabel="environment steps", ylabel="evaluation success rate", ylim=(-0.02, 1.02))
     ax.set_title(title)
     ax.legend(fontsize=8)

@@ -4,9 +4,17 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
-from pipeline.teacher.report import ReportConfig, curve_band, find_runs, group_rows, make_report
+from pipeline.teacher.report import (
+    ReportConfig,
+    curve_band,
+    find_runs,
+    group_rows,
+    make_report,
+    seed_spans,
+)
 from pipeline.teacher.sweep import SweepConfig, SweepError, option_flags, plan, run_sweep
 
 TINY = ("num-envs=2", "total-steps=64", "eval-envs=1", "ppo.hidden=16", "ppo.epochs=1",
@@ -124,3 +132,42 @@ def test_a_finished_runs_last_evaluation_past_its_budget_is_on_the_curve(tmp_pat
     steps, mean, _, count = curve_band([run])
     assert list(steps) == [0, 500, 1000, 1024]
     assert list(mean) == pytest.approx([0.1, 0.2, 0.2, 0.6]) and list(count) == [1, 1, 1, 1]
+
+
+def test_the_mean_is_solid_only_where_every_seed_counts(tmp_path):
+    """A run resumed past the others' budget must not turn the mean into that one seed's curve
+    unmarked: past the shorter runs' end the mean is the dashed span."""
+    from pipeline.teacher.report import Run, plot_curves
+
+    short = Run(
+        dir=tmp_path, variant="", task="t", method="m", seed=0, total_steps=1000,
+        evals=[(0, 0.0), (500, 1.0), (1000, 1.0)], finished=True, steps=1000,
+    )  # fmt: skip
+    long = Run(
+        dir=tmp_path, variant="", task="t", method="m", seed=1, total_steps=4000,
+        evals=[(0, 0.0), (500, 0.0), (1000, 0.0), (1500, 0.0)], finished=False, steps=1600,
+    )  # fmt: skip
+    steps, mean, _, count = curve_band([short, long])
+    assert list(steps) == [0, 500, 1000, 1500]
+    full, part = seed_spans(count, 2)
+    assert list(full) == [True, True, True, False]
+    assert list(part) == [False, False, True, True]  # joins the solid span at 1000
+    assert mean[-1] == 0.0  # the one seed left: why it is drawn apart
+    assert list(seed_spans(np.array([1, 1]), 1)[1]) == [False, False]
+    plot_curves([short, long], tmp_path / "c.png", "t")
+    assert (tmp_path / "c.png").stat().st_size > 1000
+
+
+def test_a_run_resumed_to_a_larger_budget_is_unfinished_until_it_ends_again(tmp_path):
+    """Its summary.json is the old budget's until the new one is reached: the report reads the
+    run as unfinished, as far as its metrics go."""
+    evals = [(0, 0.0), (500, 0.0), (1000, 0.5), (1500, 0.5)]
+    _fake_run(tmp_path, "", "a", 0, evals, total=2000, finished=False)
+    d = tmp_path / "box_push" / "a" / "seed0"
+    (d / "summary.json").write_text(json.dumps({"steps": 1000, "stopped_at_success": False}))
+    (run,) = find_runs(tmp_path)
+    assert not run.finished and run.steps == 1500
+    steps, _, _, count = curve_band([run])
+    assert list(steps) == [0, 500, 1000, 1500] and list(count) == [1, 1, 1, 1]  # not to 2000
+    (d / "summary.json").write_text(json.dumps({"steps": 2048, "stopped_at_success": False}))
+    assert find_runs(tmp_path)[0].finished
