@@ -87,20 +87,18 @@ def find_runs(root: Path) -> list[Run]:
         evals = [(int(r["step"]), float(r["eval_success"])) for r in rows if "eval_success" in r]
         summary_path = d / "summary.json"
         summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
-        steps = max((int(r["step"]) for r in rows), default=0)
-        if summary:
-            steps = max(steps, int(summary["steps"]))
+        done_steps = int(summary["steps"]) if summary else 0
+        steps = max([done_steps, *(int(r["step"]) for r in rows)])
+        stopped = bool(summary and summary.get("stopped_at_success"))
         total = int(cfg["total_steps"])
         # A summary is written when a run ends; one resumed to a larger budget (the config says
         # so) keeps its old summary until it ends again, and is unfinished meanwhile.
-        finished = summary is not None and (
-            int(summary["steps"]) >= total or bool(summary.get("stopped_at_success"))
-        )
+        finished = summary is not None and (done_steps >= total or stopped)
         run = Run(
             dir=d, variant=variant, task=str(cfg["task"]), method=str(cfg["method"]),
             seed=int(cfg.get("seed", 0)), total_steps=total, evals=evals,
             finished=finished, steps=steps,
-            stopped_at_success=bool(summary and summary.get("stopped_at_success")),
+            stopped_at_success=stopped,
             wall_s=summary.get("wall_s") if summary else None,
         )  # fmt: skip
         run.figures = paper_figures(evals, run.total_steps)
