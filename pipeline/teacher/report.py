@@ -323,6 +323,18 @@ def seed_spans(count: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     return full, part
 
 
+def split_start(task: str) -> tuple[str, str]:
+    """('retrieval:start=pre_contact') -> ('retrieval', 'start=pre_contact'). A start option is
+    how a method begins (the paper's TR-PrePose is TR from a pre-contact start), not another
+    task, so its runs are drawn on the task's figure beside the other methods."""
+    from pipeline.sim.tasks import parse_task
+
+    name, options = parse_task(task)
+    start = options.pop("start", None)
+    rest = ",".join(f"{k}={v}" for k, v in options.items())
+    return (f"{name}:{rest}" if rest else name), (f"start={start}" if start else "")
+
+
 def plot_curves(runs: list[Run], path: Path, title: str) -> None:
     import matplotlib
 
@@ -331,7 +343,9 @@ def plot_curves(runs: list[Run], path: Path, title: str) -> None:
 
     groups: dict[str, list[Run]] = {}
     for r in runs:
-        groups.setdefault("/".join(x for x in (r.variant, r.method) if x), []).append(r)
+        start = split_start(r.task)[1]
+        method = f"{r.method} ({start})" if start else r.method
+        groups.setdefault("/".join(x for x in (r.variant, method) if x), []).append(r)
     fig, ax = plt.subplots(figsize=(7, 4))
     for i, (name, rs) in enumerate(sorted(groups.items())):
         steps, mean, std, count = curve_band(rs)
@@ -391,10 +405,10 @@ def make_report(cfg: ReportConfig) -> dict[str, Any]:
         for r in runs
     ]  # fmt: skip
     _write_csv(paths["runs_csv"], per_run)
-    for task in sorted({r.task for r in runs}):
+    for task in sorted({split_start(r.task)[0] for r in runs}):
         safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in task)
         png = out / f"curves_{safe}.png"
-        plot_curves([r for r in runs if r.task == task], png, task)
+        plot_curves([r for r in runs if split_start(r.task)[0] == task], png, task)
         paths[f"curves_{task}"] = png
     return {"rows": rows, "runs": len(runs), "paths": {k: str(v) for k, v in paths.items()}}
 

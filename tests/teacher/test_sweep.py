@@ -171,3 +171,30 @@ def test_a_run_resumed_to_a_larger_budget_is_unfinished_until_it_ends_again(tmp_
     assert list(steps) == [0, 500, 1000, 1500] and list(count) == [1, 1, 1, 1]  # not to 2000
     (d / "summary.json").write_text(json.dumps({"steps": 2048, "stopped_at_success": False}))
     assert find_runs(tmp_path)[0].finished
+
+
+def test_a_start_option_is_drawn_beside_the_tasks_methods(tmp_path, monkeypatch):
+    """TR-PrePose (`retrieval:start=pre_contact`, method tr) is a baseline on retrieval, not a
+    task of its own: one figure holds it, its legend naming the start; other options keep
+    their own figure."""
+    from pipeline.teacher import report
+
+    assert report.split_start("retrieval:start=pre_contact") == ("retrieval", "start=pre_contact")
+    assert report.split_start("inhand:facing=down,start=x") == ("inhand:facing=down", "start=x")
+    assert report.split_start("retrieval") == ("retrieval", "")
+    for task, method in [("retrieval", "tr"), ("retrieval:start=pre_contact", "tr"),
+                         ("inhand:facing=down", "tr")]:  # fmt: skip
+        d = tmp_path / task.replace(":", "@") / method / "seed0"
+        d.mkdir(parents=True)
+        (d / "config.json").write_text(json.dumps({"task": task, "method": method, "seed": 0,
+                                                   "total_steps": 1000}))  # fmt: skip
+        (d / "metrics.jsonl").write_text(json.dumps({"step": 0, "eval_success": 0.0}) + "\n")
+    drawn, plot = {}, report.plot_curves
+    monkeypatch.setattr(report, "plot_curves",
+                        lambda runs, path, title: drawn.update({path.name: runs}))  # fmt: skip
+    report.make_report(report.ReportConfig(dir=tmp_path, by_start=False))
+    assert sorted(drawn) == ["curves_inhand_facing_down.png", "curves_retrieval.png"]
+    assert sorted(r.task for r in drawn["curves_retrieval.png"]) == [
+        "retrieval", "retrieval:start=pre_contact"]  # fmt: skip
+    plot(drawn["curves_retrieval.png"], tmp_path / "c.png", "retrieval")
+    assert (tmp_path / "c.png").stat().st_size > 1000
